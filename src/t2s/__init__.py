@@ -1,0 +1,10 @@
+"""t2s: Tokenized Skill Scaling for lifelong robot imitation learning on LIBERO."""
+
+__version__ = "0.1.0"
+
+
+class T2SError(Exception):
+    """A user-facing error: the message says what is wrong, where, and how to fix it.
+
+    The CLI prints these without a traceback; everything else is a bug.
+    """

@@ -1,0 +1,1 @@
+"""Scripted experts: privileged-state controllers that emit the 7-d OSC actions a policy emits."""

@@ -1,0 +1,30 @@
+"""What one expert rollout records: enough to write a LIBERO demo and to re-render it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class ExpertEpisode:
+    """One episode, recorded without cameras.
+
+    ``states[t]`` is the flattened MuJoCo state *before* ``actions[t]`` is applied, so
+    replaying ``states`` reproduces the observations the policy would have seen.
+    ``proprio`` holds what the rollout observed at each state (keys as in LIBERO's
+    obs group: joint_states, gripper_states, ee_pos, ee_ori), used to check replays.
+    """
+
+    seed: int
+    init_state: np.ndarray
+    states: np.ndarray  # (T, state_dim) float64
+    actions: np.ndarray  # (T, 7) float64 in [-1, 1]
+    success: bool
+    proprio: dict[str, np.ndarray] = field(default_factory=dict)
+    failure_reason: str = ""
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.actions.shape[0])

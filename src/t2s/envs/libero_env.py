@@ -1,0 +1,148 @@
+"""One LIBERO environment for (suite, task): cameras, image size, render profile, seed.
+
+Conventions used everywhere in t2s (demos, features, evaluation):
+- images are upright (robosuite's "opencv" image convention; the simulator itself renders
+  them flipped, which robosuite calls "opengl");
+- episodes reset without rebuilding the simulation (robosuite's ``hard_reset=False``);
+- placements sampled by the environment are seeded per episode through ``reset(seed=...)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+import types
+from dataclasses import dataclass
+
+import numpy as np
+
+from t2s import T2SError
+from t2s.envs.gl import configure_gl
+from t2s.envs.suites import TaskSpec, evaluation_init_states, get_task
+
+IMAGE_CONVENTION = "opencv"  # upright; recorded in every dataset as macros_image_convention
+CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
+CONTROL_FREQ = 20
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that changes what an environment shows or how it behaves."""
+
+    cameras: bool = True
+    image_size: int = 128
+    render_profile: str = "fast"
+
+
+def _import_robosuite() -> None:
+    """Import robosuite after the GL back-end is chosen, with t2s's conventions set."""
+    configure_gl()
+    # robosuite warns on every import unless a private macro file exists; t2s uses the
+    # defaults on purpose, so an empty one is registered.
+    sys.modules.setdefault("robosuite.macros_private", types.ModuleType("robosuite.macros_private"))
+    import robosuite.macros as macros
+
+    macros.IMAGE_CONVENTION = IMAGE_CONVENTION
+
+
+class LiberoEnv:
+    """A LIBERO task environment with t2s's conventions; ``raw`` is robosuite's env."""
+
+    def __init__(self, task: TaskSpec, config: EnvConfig = EnvConfig(), seed: int = 0):
+        from t2s.envs.render_profiles import apply_render_profile, check_render_profile
+
+        check_render_profile(config.render_profile)
+        _import_robosuite()
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        self.task = task
+        self.config = config
+        self.seed = seed
+        kwargs = dict(
+            bddl_file_name=task.bddl_file,
+            use_camera_obs=config.cameras,
+            has_renderer=False,
+            has_offscreen_renderer=config.cameras,
+            camera_heights=config.image_size,
+            camera_widths=config.image_size,
+            control_freq=CONTROL_FREQ,
+            hard_reset=False,
+        )
+        np.random.seed(seed)
+        with contextlib.redirect_stdout(io.StringIO()):
+            self._wrapper = ControlEnv(**kwargs)
+        apply_render_profile(self._wrapper.env, config.render_profile)
+
+    # -- properties -----------------------------------------------------------------
+    @property
+    def raw(self):
+        """robosuite's environment (for privileged state: sim, objects, sites)."""
+        return self._wrapper.env
+
+    @property
+    def sim(self):
+        return self._wrapper.env.sim
+
+    @property
+    def language(self) -> str:
+        return self._wrapper.language_instruction
+
+    # -- episodes -------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> dict:
+        """A new episode from a placement the environment samples (seeded if given)."""
+        if seed is not None:
+            np.random.seed(seed)
+        return self._wrapper.reset()
+
+    def reset_to(self, state: np.ndarray) -> dict:
+        """A new episode from a flattened MuJoCo state (e.g. an evaluation init state)."""
+        self._wrapper.reset()
+        return self.set_state(state)
+
+    def set_state(self, state: np.ndarray) -> dict:
+        """Jump to a flattened MuJoCo state and return its observation (no reset)."""
+        expected = self.sim.get_state().flatten().shape[0]
+        if np.shape(state) != (expected,):
+            raise T2SError(
+                f"state has shape {np.shape(state)} but {self.task.suite} task "
+                f"{self.task.task_id} needs ({expected},): is it from another task?"
+            )
+        return self._wrapper.regenerate_obs_from_state(np.asarray(state, dtype=np.float64))
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        return self._wrapper.step(np.asarray(action, dtype=np.float64))
+
+    def get_state(self) -> np.ndarray:
+        return self._wrapper.get_sim_state().copy()
+
+    def success(self) -> bool:
+        return bool(self._wrapper.check_success())
+
+    def close(self) -> None:
+        self._wrapper.close()
+
+    def __enter__(self) -> "LiberoEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_env(
+    suite: str,
+    task_id: int,
+    *,
+    cameras: bool = True,
+    image_size: int = 128,
+    render_profile: str = "fast",
+    seed: int = 0,
+) -> LiberoEnv:
+    """The one way t2s creates a LIBERO environment."""
+    if image_size < 8:
+        raise T2SError(f"image size {image_size} is too small; use at least 8 (LIBERO uses 128)")
+    config = EnvConfig(cameras=cameras, image_size=image_size, render_profile=render_profile)
+    return LiberoEnv(get_task(suite, task_id), config, seed=seed)
+
+
+__all__ = ["CAMERA_NAMES", "EnvConfig", "LiberoEnv", "make_env", "evaluation_init_states"]
