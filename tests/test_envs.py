@@ -60,11 +60,18 @@ def camera_env():
     env.close()
 
 
-def test_env_with_cameras_renders_both_views(camera_env):
-    obs = camera_env.reset(seed=0)
-    for key in ("agentview_image", "robot0_eye_in_hand_image"):
-        assert obs[key].shape == (64, 64, 3) and obs[key].dtype == np.uint8
-        assert obs[key].std() > 5, f"{key} looks blank"
+@pytest.mark.parametrize("suite", PAPER_SUITES)
+def test_env_with_cameras_renders_both_views(suite, camera_env):
+    env = camera_env if suite == "libero_object" else make_env(suite, 0, image_size=64, render_profile="upstream")
+    try:
+        obs = env.reset(seed=0)
+        obs, *_ = env.step(np.zeros(7))
+        for key in ("agentview_image", "robot0_eye_in_hand_image"):
+            assert obs[key].shape == (64, 64, 3) and obs[key].dtype == np.uint8
+            assert obs[key].std() > 5, f"{key} looks blank"
+    finally:
+        if env is not camera_env:
+            env.close()
 
 
 def _paint_body(env, body_name: str, rgba=(1.0, 0.0, 1.0, 1.0)) -> None:
@@ -131,3 +138,16 @@ def test_seeded_resets_sample_the_same_placement(camera_env):
 def test_state_from_another_task_is_refused(camera_env):
     with pytest.raises(T2SError, match="another task"):
         camera_env.set_state(np.zeros(3))
+
+
+def test_two_envs_in_one_process_render_independently(camera_env):
+    """robosuite renders into the current GL context; a second env must not corrupt the first."""
+    env = camera_env
+    env.reset(seed=5)
+    state = env.get_state()
+    before = env.set_state(state)["agentview_image"].copy()
+    other = make_env("libero_goal", 0, image_size=64, render_profile="upstream")
+    other.reset(seed=0)
+    assert np.array_equal(before, env.set_state(state)["agentview_image"])
+    other.close()
+    assert np.array_equal(before, env.set_state(state)["agentview_image"])

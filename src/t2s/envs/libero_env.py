@@ -89,10 +89,22 @@ class LiberoEnv:
         return self._wrapper.language_instruction
 
     # -- episodes -------------------------------------------------------------------
+    def _activate_gl(self) -> None:
+        """Make this env's GL context current before anything renders.
+
+        robosuite renders into whatever context is current, so with two envs in one
+        process the second one's creation (or closing) silently corrupts the first one's
+        images. Every method that returns an observation calls this first.
+        """
+        context = self.sim._render_context_offscreen if self.config.cameras else None
+        if context is not None:
+            context.gl_ctx.make_current()
+
     def reset(self, seed: int | None = None) -> dict:
         """A new episode from a placement the environment samples (seeded if given)."""
         if seed is not None:
             np.random.seed(seed)
+        self._activate_gl()
         return self._wrapper.reset()
 
     def reset_to(self, state: np.ndarray) -> dict:
@@ -108,9 +120,11 @@ class LiberoEnv:
                 f"state has shape {np.shape(state)} but {self.task.suite} task "
                 f"{self.task.task_id} needs ({expected},): is it from another task?"
             )
+        self._activate_gl()
         return self._wrapper.regenerate_obs_from_state(np.asarray(state, dtype=np.float64))
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        self._activate_gl()
         return self._wrapper.step(np.asarray(action, dtype=np.float64))
 
     def get_state(self) -> np.ndarray:
@@ -120,6 +134,8 @@ class LiberoEnv:
         return bool(self._wrapper.check_success())
 
     def close(self) -> None:
+        # robosuite frees the MuJoCo render buffers in the *current* GL context: make it ours.
+        self._activate_gl()
         self._wrapper.close()
 
     def __enter__(self) -> "LiberoEnv":
