@@ -30,15 +30,22 @@ def _backend_env(backend: str) -> dict[str, str]:
     return {"MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
 
 
+PROBE_TIMEOUT_S = 300  # a loaded machine can take minutes to start Python and mujoco
+
+
 def probe(backend: str) -> str | None:
     """The renderer string if `backend` can make a context in a fresh process, else None."""
     env = {**os.environ, **_backend_env(backend)}
     try:
         out = subprocess.run(
-            [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=60
+            [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True,
+            timeout=PROBE_TIMEOUT_S,
         )
     except subprocess.TimeoutExpired:
-        return None
+        raise T2SError(
+            f"probing the {backend} OpenGL back-end did not finish in {PROBE_TIMEOUT_S} s "
+            "(is the machine overloaded?); set MUJOCO_GL=egl or MUJOCO_GL=osmesa to skip the probe"
+        ) from None
     return out.stdout.strip().splitlines()[-1] if out.returncode == 0 and out.stdout.strip() else None
 
 
@@ -58,6 +65,18 @@ def configure_gl() -> str:
         f"or\n  sudo apt-get install -y {APT_PACKAGES['osmesa']}\n"
         "then run `t2s envs check`."
     )
+
+
+def make_current(sim) -> None:
+    """Make the GL context of a robosuite sim current, before it renders or frees buffers.
+
+    robosuite 1.4 never does this itself, and it renders into (and frees MuJoCo's buffers
+    in) whatever context is current: with several envs with cameras in one process, one
+    env's creation or closing silently corrupts another's images.
+    """
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    if ctx is not None:
+        ctx.gl_ctx.make_current()
 
 
 def renderer_string() -> str:

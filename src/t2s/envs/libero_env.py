@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from t2s import T2SError
-from t2s.envs.gl import configure_gl
+from t2s.envs.gl import configure_gl, make_current
 from t2s.envs.suites import TaskSpec, evaluation_init_states, get_task
 
 IMAGE_CONVENTION = "opencv"  # upright; recorded in every dataset as macros_image_convention
@@ -89,28 +89,33 @@ class LiberoEnv:
         return self._wrapper.language_instruction
 
     # -- episodes -------------------------------------------------------------------
-    def _activate_gl(self) -> None:
-        """Make this env's GL context current before anything renders.
-
-        robosuite renders into whatever context is current, so with two envs in one
-        process the second one's creation (or closing) silently corrupts the first one's
-        images. Every method that returns an observation calls this first.
-        """
-        context = self.sim._render_context_offscreen if self.config.cameras else None
-        if context is not None:
-            context.gl_ctx.make_current()
+    def make_gl_current(self) -> None:
+        """Make this env's GL context current (every method that renders calls it first)."""
+        make_current(self.sim)
 
     def reset(self, seed: int | None = None) -> dict:
         """A new episode from a placement the environment samples (seeded if given)."""
         if seed is not None:
             np.random.seed(seed)
-        self._activate_gl()
-        return self._wrapper.reset()
+        self.make_gl_current()
+        obs = self._wrapper.reset()
+        self._forget_gripper_command()
+        return obs
 
     def reset_to(self, state: np.ndarray) -> dict:
         """A new episode from a flattened MuJoCo state (e.g. an evaluation init state)."""
-        self._wrapper.reset()
+        self.reset()
         return self.set_state(state)
+
+    def _forget_gripper_command(self) -> None:
+        """Start each episode with the gripper command a freshly built env has.
+
+        robosuite's gripper integrates its commands in ``current_action``, set only when
+        the model is built; a reset without rebuild would carry the last episode's value
+        into the next one, making an episode depend on the episodes run before it.
+        """
+        for robot in self.raw.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
 
     def set_state(self, state: np.ndarray) -> dict:
         """Jump to a flattened MuJoCo state and return its observation (no reset)."""
@@ -120,11 +125,11 @@ class LiberoEnv:
                 f"state has shape {np.shape(state)} but {self.task.suite} task "
                 f"{self.task.task_id} needs ({expected},): is it from another task?"
             )
-        self._activate_gl()
+        self.make_gl_current()
         return self._wrapper.regenerate_obs_from_state(np.asarray(state, dtype=np.float64))
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
-        self._activate_gl()
+        self.make_gl_current()
         return self._wrapper.step(np.asarray(action, dtype=np.float64))
 
     def get_state(self) -> np.ndarray:
@@ -135,7 +140,7 @@ class LiberoEnv:
 
     def close(self) -> None:
         # robosuite frees the MuJoCo render buffers in the *current* GL context: make it ours.
-        self._activate_gl()
+        self.make_gl_current()
         self._wrapper.close()
 
     def __enter__(self) -> "LiberoEnv":
