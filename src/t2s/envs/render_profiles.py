@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,6 +37,7 @@ import numpy as np
 
 from t2s import T2SError
 from t2s.envs.gl import make_current
+from t2s.files import cache_root, save_npz
 
 RENDER_PROFILES = ("upstream", "fast")
 MESH_GEOM = 7  # mujoco.mjtGeom.mjGEOM_MESH (mujoco is imported late, after GL set-up)
@@ -72,8 +71,7 @@ def check_render_profile(profile: str) -> str:
 
 def mesh_cache_dir() -> Path:
     """Where decimated meshes live: ``$T2S_CACHE_DIR/meshes`` or ``~/.cache/t2s/meshes``."""
-    root = os.environ.get("T2S_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "t2s")
-    return Path(root) / "meshes"
+    return cache_root() / "meshes"
 
 
 # -- which meshes ---------------------------------------------------------------------
@@ -166,16 +164,7 @@ class Simplified:
 
     def save(self, path: Path) -> None:
         """Atomic: concurrent builders never see (or leave) a half-written file."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, face=self.face, facetexcoord=self.facetexcoord, normal=self.normal)
-            os.chmod(tmp, 0o644)  # mkstemp makes it private; a cache is shareable
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        save_npz(path, face=self.face, facetexcoord=self.facetexcoord, normal=self.normal)
 
     @classmethod
     def load(cls, path: Path) -> "Simplified | None":

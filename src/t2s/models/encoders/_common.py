@@ -5,17 +5,10 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import torch
-
-
-def cache_root() -> Path:
-    """Where derived artefacts live: ``$T2S_CACHE_DIR`` or ``~/.cache/t2s``."""
-    root = os.environ.get("T2S_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "t2s")
-    return Path(root)
 
 
 def file_sha256(path: Path) -> str:

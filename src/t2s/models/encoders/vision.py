@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from importlib.metadata import version
@@ -29,7 +27,8 @@ import numpy as np
 import torch
 
 from t2s import T2SError
-from t2s.models.encoders._common import cache_root, file_sha256, torch_threads
+from t2s.files import atomic_path, cache_root
+from t2s.models.encoders._common import file_sha256, torch_threads
 
 Form = Literal["map", "pooled"]
 Backend = Literal["auto", "torch", "onnxruntime"]
@@ -106,22 +105,15 @@ def export_onnx(image_size: int, path: Path) -> None:
     """Export the feature map to ONNX (batch axis dynamic), atomically: temp file + rename."""
     if importlib.util.find_spec("onnx") is None:
         raise T2SError("exporting the vision encoder to ONNX needs the `onnx` package: pip install onnx==1.23.2")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         dummy = torch.zeros(2, 3, image_size, image_size)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the legacy exporter's deprecation and folding notes
             torch.onnx.export(
-                _FeatureMap(image_size), (dummy,), tmp, dynamo=False, opset_version=ONNX_OPSET,
+                _FeatureMap(image_size), (dummy,), str(tmp), dynamo=False, opset_version=ONNX_OPSET,
                 input_names=["images"], output_names=["features"],
                 dynamic_axes={"images": {0: "batch"}, "features": {0: "batch"}},
             )
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def _onnx_runner(image_size: int, cache_dir: Path | None, threads: int | None) -> Runner:

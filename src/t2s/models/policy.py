@@ -1,0 +1,425 @@
+"""The behaviour-cloning policy: T2S (every parameter a pool token) and its ``nn.Linear`` twin.
+
+LIBERO-style (DESIGN §2, §8), on pre-computed frozen features. Per time step the tokens
+
+    [language, proprioception (joints 7 + gripper 2), agentview, eye-in-hand]
+
+(each camera one pooled token, or ``map_tokens`` feature-map tokens with a fixed spatial
+code), each brought to ``d_model`` by its own input map, plus a sinusoidal temporal code.
+A temporal transformer with a block-causal mask runs over up to ``history`` steps; the output
+at each step's language token feeds the head map and the head (GMM or MSE, ``heads.py``),
+which predicts a chunk of ``chunk`` actions per step. The loss covers every step.
+
+One architecture, two layer factories (``transformer.py``): ``T2SPolicy`` makes every map a
+Pattention whose pool plans ``num_tasks`` tasks of ``*_tokens`` tokens each (so n = j·K and
+the per-task network does not shrink as K grows); ``LinearPolicy`` makes them ``nn.Linear``
+(or Linear–GELU–Linear for the FFN and head) for the baselines.
+
+Batches are dicts of tensors, B episodes × T ≤ history steps, time-aligned windows that
+start at their first real step (step i of a window sits at temporal position i, as the
+newest step of a rolling rollout history does):
+
+    language (B, 384)   proprio (B, T, 9)   agentview, eye_in_hand (B, T, F) or (B, T, 16, F)
+    actions (B, T, C, 7)  (for the loss)    mask (B, T) or (B, T, C), optional, 1 = real target
+
+A window that runs past the end of its demo is padded at the end and masked there; since a
+step never sees later steps, padding cannot change the real ones, so no attention mask is
+needed for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+from collections import deque
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Literal, Self
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+import t2s.models.pattention as pools
+from t2s import T2SError
+from t2s.files import atomic_path
+from t2s.models.heads import GMMHead, Head, MSEHead
+from t2s.models.pattention import Guidance, Normalisation, Pattention, PattentionConfig, TaskTokens
+from t2s.models.transformer import LayerFactory, TemporalTransformer, linear_factory, sinusoid
+
+HeadKind = Literal["gmm", "mse"]
+VisualForm = Literal["pooled", "map"]
+CHECKPOINT_FORMAT = "t2s-policy/1"
+# Only shapes the initial values, all of which are in the state dict.
+INIT_ONLY_FIELDS = ("seed",)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Sizes and choices of the policy; the defaults are LIBERO's ResNet-T sizes (DESIGN §8).
+
+    ``*_tokens`` are the tokens one task uses in each map of that kind (j); a T2S pool holds
+    j·num_tasks. At the defaults one task's active parameters are about those of the
+    ``nn.Linear`` twin (Linear 64→384 ≈ 64 tokens, MLP 256 = 256 tokens).
+    ``chunk``: actions predicted per step (1: the paper's setting; DESIGN §9 found chunks
+    with temporal ensembling much better for frozen features). ``ensemble_decay``: ACT's m,
+    weights exp(−m·i) with i = 0 the oldest prediction; 0 is the plain average of §9.
+    ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
+    ``seed`` fixes the initial values (and the pools' fixed language projections).
+    """
+
+    language_dim: int = 384
+    proprio_dim: int = 9
+    visual_dim: int = 1280
+    visual: VisualForm = "pooled"
+    map_tokens: int = 16
+    action_dim: int = 7
+    history: int = 10
+    d_model: int = 64
+    n_layers: int = 4
+    n_heads: int = 6
+    head_dim: int = 64
+    dropout: float = 0.1
+    input_tokens: int = 64
+    attn_tokens: int = 64
+    ffn_tokens: int = 256
+    head_tokens: int = 256
+    head: HeadKind = "gmm"
+    modes: int = 5
+    chunk: int = 1
+    ensemble_decay: float = 0.0
+    mu: float = 0.5
+    normalisation: Normalisation = "softmax"
+    guidance: Guidance = "language"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "int" and value < 1 and f.name != "seed":
+                raise T2SError(f"PolicyConfig.{f.name} must be >= 1, got {value}")
+        choices = {"head": ("gmm", "mse"), "visual": ("pooled", "map")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise T2SError(f"PolicyConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.dropout < 1.0 or self.ensemble_decay < 0.0:
+            raise T2SError(
+                f"PolicyConfig: dropout must lie in [0, 1) and ensemble_decay be >= 0, "
+                f"got {self.dropout} and {self.ensemble_decay}"
+            )
+
+    @classmethod
+    def profile(cls, name: str, **overrides: Any) -> PolicyConfig:
+        """A named profile (``PROFILES``), with fields overridden."""
+        if name not in PROFILES:
+            raise T2SError(f"unknown policy profile {name!r}; choose one of: {', '.join(PROFILES)}")
+        return cls(**{**PROFILES[name], **overrides})
+
+    def view_shape(self) -> tuple[int, ...]:
+        """Per step and camera: ``(visual_dim,)`` pooled or ``(map_tokens, visual_dim)``."""
+        return (self.visual_dim,) if self.visual == "pooled" else (self.map_tokens, self.visual_dim)
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "libero": {},  # the defaults: LIBERO's sizes and GMM head, one action per step
+    "paper": {"head": "mse"},  # the T2S paper: LIBERO's policy trained with mean squared error
+    # CPU-sized; 8-step chunks with ensembling as DESIGN §9's best frozen-feature recipe.
+    "laptop": dict(n_layers=2, n_heads=4, head_dim=32, attn_tokens=32, ffn_tokens=128,
+                   head_tokens=128, chunk=8),
+    "test": dict(d_model=16, n_layers=2, n_heads=2, head_dim=8, dropout=0.0, input_tokens=4, attn_tokens=4,
+                 ffn_tokens=8, head_tokens=8, history=4, modes=3),
+}
+
+
+def make_head(config: PolicyConfig) -> Head:
+    if config.head == "gmm":
+        return GMMHead(config.modes, config.chunk, config.action_dim)
+    return MSEHead(config.chunk, config.action_dim)
+
+
+def pattention_factory(config: PolicyConfig, num_tasks: int) -> LayerFactory:
+    """Pattention maps with pools of j·num_tasks tokens; each layer its own projection seed."""
+    seeds = itertools.count(config.seed)
+
+    def make(d_in: int, d_out: int, tokens: int, mlp: bool) -> nn.Module:  # a Pattention is an MLP anyway
+        return Pattention(PattentionConfig(
+            d_in=d_in, d_out=d_out, n_tokens=tokens * num_tasks, num_tasks=num_tasks, mu=config.mu,
+            normalisation=config.normalisation, guidance=config.guidance, n_layers=config.n_layers,
+            model_dim=config.d_model, embed_dim=config.language_dim, seed=next(seeds),
+        ))
+
+    return make
+
+
+class Policy(nn.Module):
+    """The architecture (module docstring), with its maps from ``make``; see the subclasses."""
+
+    def __init__(self, config: PolicyConfig, make: LayerFactory, num_tasks: int | None) -> None:
+        super().__init__()
+        c = self.config = config
+        self.num_tasks = num_tasks
+        self.head = make_head(config)
+        with torch.random.fork_rng(devices=[]):  # the same config gives the same initial values
+            torch.manual_seed(c.seed)
+            self.language = make(c.language_dim, c.d_model, c.input_tokens, False)
+            self.proprio = make(c.proprio_dim, c.d_model, c.input_tokens, False)
+            self.agentview = make(c.visual_dim, c.d_model, c.input_tokens, False)
+            self.eye_in_hand = make(c.visual_dim, c.d_model, c.input_tokens, False)
+            self.transformer = TemporalTransformer(
+                c.n_layers, c.d_model, c.n_heads, c.head_dim, c.attn_tokens, c.ffn_tokens, c.dropout, make
+            )
+            self.head_map = make(c.d_model, self.head.out_dim, c.head_tokens, True)
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(self, batch: Mapping[str, Tensor], task: int) -> dict[str, Tensor]:
+        """Head outputs per step (``heads.py``) and ``features`` (B, T, d_model): the head's input."""
+        steps = self._check_batch(batch, targets=False)[1]
+        x = self.tokens(batch, task)
+        per_step = x.shape[2]
+        x = self.transformer(x.flatten(1, 2), task, steps).unflatten(1, (steps, per_step))
+        features = x[:, :, 0]  # the language token of each step
+        return {"features": features, **self.head.outputs(self.head_map(features, task))}
+
+    def tokens(self, batch: Mapping[str, Tensor], task: int) -> Tensor:
+        """The input tokens ``(B, T, tokens per step, d_model)``, temporal code added."""
+        ref = self._reference()
+        b, t = batch["proprio"].shape[:2]
+        language = self.language(batch["language"].to(ref), task)[:, None, None].expand(b, t, 1, -1)
+        proprio = self.proprio(batch["proprio"].to(ref), task).unsqueeze(2)
+        views = [self._view(layer, batch[key].to(ref), task)
+                 for key, layer in (("agentview", self.agentview), ("eye_in_hand", self.eye_in_hand))]
+        x = torch.cat([language, proprio, *views], dim=2)
+        return x + sinusoid(t, self.config.d_model, device=x.device).to(x)[:, None]
+
+    def _view(self, layer: nn.Module, features: Tensor, task: int) -> Tensor:
+        """One camera's tokens ``(B, T, 1 or map_tokens, d_model)``."""
+        if self.config.visual == "pooled":
+            return layer(features.unsqueeze(2), task)
+        # Map cells need a position; channels reversed so that (step a, cell b) and
+        # (step b, cell a) do not get the same sum of codes.
+        cells = sinusoid(self.config.map_tokens, self.config.d_model, device=features.device).flip(-1)
+        x = layer(features, task)
+        return x + cells.to(x)
+
+    def loss(self, batch: Mapping[str, Tensor], task: int) -> Tensor:
+        """Scalar behaviour-cloning loss over every step (and chunk target) the mask keeps."""
+        b, t = self._check_batch(batch, targets=True)
+        ref = self._reference()
+        mask = batch.get("mask", torch.ones(b, t, dtype=torch.bool)).to(ref)
+        mask = mask.unsqueeze(-1).expand(b, t, self.config.chunk) if mask.dim() == 2 else mask
+        return self.head.loss(self(batch, task), batch["actions"].to(ref), mask)
+
+    @torch.no_grad()
+    def act(self, history: History, task: int, greedy: bool = False) -> Tensor:
+        """One action ``(7,)`` in [-1, 1] for the newest step of a rollout (in eval mode).
+
+        The newest step's chunk is sampled (GMM, as LIBERO evaluates; ``greedy``: the
+        likeliest mode's mean) and ensembled with the earlier chunks' predictions for it.
+        """
+        if not history.steps:
+            raise T2SError("act(): the history holds no observation; push() the current one first")
+        with _eval_mode(self):
+            out = self(history.batch(), task)
+        chunk = self.head.predict({k: v[:, -1] for k, v in out.items()}, greedy)[0]
+        return history.ensemble(chunk.float().cpu(), self.config.ensemble_decay)
+
+    def new_history(self, language: Tensor | np.ndarray) -> History:
+        """An empty rollout history for the instruction embedding ``language`` (384,)."""
+        return History(torch.as_tensor(language, dtype=torch.float32), self.config.history, self.config.chunk)
+
+    # ------------------------------------------------------------------ batches
+
+    def batch_shapes(self, batch_size: int, seq_len: int) -> dict[str, tuple[int, ...]]:
+        """The shape of every batch entry (``mask`` optional, not listed)."""
+        c, b, t = self.config, batch_size, seq_len
+        view = (b, t, *c.view_shape())
+        return {"language": (b, c.language_dim), "proprio": (b, t, c.proprio_dim), "agentview": view,
+                "eye_in_hand": view, "actions": (b, t, c.chunk, c.action_dim)}
+
+    def dummy_batch(self, batch_size: int, seq_len: int, seed: int = 0) -> dict[str, Tensor]:
+        """A valid random batch (features, actions in (-1, 1)), for tests and shape checks."""
+        g = torch.Generator().manual_seed(seed)
+        batch = {k: torch.randn(shape, generator=g) for k, shape in self.batch_shapes(batch_size, seq_len).items()}
+        batch["language"] = F.normalize(batch["language"], dim=-1)  # MiniLM embeddings are unit-norm
+        batch["actions"] = torch.rand(batch["actions"].shape, generator=g) * 1.9 - 0.95
+        return batch
+
+    def _check_batch(self, batch: Mapping[str, Tensor], targets: bool) -> tuple[int, int]:
+        if "proprio" not in batch or batch["proprio"].dim() != 3:
+            raise T2SError("the batch needs 'proprio' of shape (batch, steps, 9); see T2SPolicy.batch_shapes")
+        b, t = batch["proprio"].shape[:2]
+        if not 1 <= t <= self.config.history:
+            raise T2SError(f"the batch has {t} steps; this policy takes 1..history={self.config.history}")
+        expected = self.batch_shapes(b, t)
+        if not targets:
+            del expected["actions"]
+        wrong = [f"{k}: expected {shape}, got {tuple(batch[k].shape) if k in batch else 'nothing'}"
+                 for k, shape in expected.items() if k not in batch or tuple(batch[k].shape) != shape]
+        if targets and "mask" in batch and tuple(batch["mask"].shape) not in ((b, t), (b, t, self.config.chunk)):
+            wrong.append(f"mask: expected {(b, t)} or {(b, t, self.config.chunk)}, got {tuple(batch['mask'].shape)}")
+        if wrong:
+            raise T2SError("the batch does not fit this policy (" + "; ".join(wrong) + ")")
+        return b, t
+
+    def _reference(self) -> Tensor:
+        """A parameter, to bring inputs to the policy's device and dtype."""
+        return next(self.parameters())
+
+    # -------------------------------------------------------------- checkpoints
+
+    def save(self, path: str | Path) -> Path:
+        """Write the policy (config, selections, tokens) atomically: old file or new, never half."""
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            torch.save({"format": CHECKPOINT_FORMAT, "state_dict": self.state_dict()}, tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """The policy saved at ``path``, built with the configuration stored in it."""
+        state = _read_checkpoint(path)
+        extra = state["_extra_state"]
+        if extra["kind"] != cls.__name__:
+            raise T2SError(f"{path} holds a {extra['kind']}, not a {cls.__name__}; load it with {extra['kind']}.load")
+        names = {f.name for f in fields(PolicyConfig)}
+        if set(extra["config"]) != names:
+            raise T2SError(f"{path} was saved by another version of t2s (policy config fields differ)")
+        policy = cls(PolicyConfig(**extra["config"]), num_tasks=extra["num_tasks"])
+        policy.load_state_dict(state)
+        return policy
+
+    def restore(self, path: str | Path) -> None:
+        """Load a checkpoint into this policy; a T2SError if it was saved with another configuration."""
+        self.load_state_dict(_read_checkpoint(path))
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return {"kind": type(self).__name__, "config": asdict(self.config), "num_tasks": self.num_tasks}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Runs before any layer loads: refuse a checkpoint of another kind or configuration."""
+        mine = self.get_extra_state()
+        diff = [f"{k}: checkpoint {state.get(k)!r}, policy {mine[k]!r}" for k in ("kind", "num_tasks")
+                if state.get(k) != mine[k]]
+        saved = state.get("config", {})
+        diff += [f"{k}: checkpoint {saved.get(k)!r}, policy {v!r}" for k, v in mine["config"].items()
+                 if k not in INIT_ONLY_FIELDS and saved.get(k) != v]
+        if diff:
+            raise T2SError("the checkpoint does not fit this policy (" + "; ".join(diff) + "); "
+                           "build the policy from the checkpoint with load(path)")
+
+
+class T2SPolicy(Policy):
+    """The T2S policy: every learnable parameter is a token of some Pattention's pool.
+
+    Learning task k: ``add_task(k, embedding)``, then optimise ``trainable_parameters()``
+    (task k's fresh tokens) on ``loss(batch, k)``; nothing any task < k uses can change.
+    """
+
+    def __init__(self, config: PolicyConfig, num_tasks: int) -> None:
+        if not isinstance(num_tasks, int) or num_tasks < 1:
+            raise T2SError(f"T2SPolicy needs num_tasks >= 1 (the tasks its pools plan for), got {num_tasks!r}")
+        super().__init__(config, pattention_factory(config, num_tasks), num_tasks)
+
+    def add_task(self, task: int, instruction: Tensor | np.ndarray) -> None:
+        """Select task ``task``'s tokens in every layer by its instruction embedding (DESIGN §2).
+
+        Takes the 384-d embedding (``t2s.models.encoders.LanguageEncoder``), the same vector
+        that the batches carry as ``language``: the policy stays free of encoders, and
+        selection and conditioning cannot disagree. Freezes everything else.
+        """
+        if isinstance(instruction, str):
+            raise T2SError(
+                f"add_task({task}, {instruction!r}): pass the instruction's {self.config.language_dim}-d embedding "
+                "(t2s.models.encoders.LanguageEncoder), not its text"
+            )
+        pools.add_task(self, task, torch.as_tensor(instruction, dtype=torch.float32))
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Exactly what training the current task may change: its specific tokens in every layer."""
+        return pools.trainable_parameters(self)
+
+    def token_report(self) -> dict[int, dict[str, TaskTokens]]:
+        """Per task (in the order added) and layer name: shared, specific, trainable fractions."""
+        report: dict[int, dict[str, TaskTokens]] = {}
+        for name, rows in pools.token_report(self).items():
+            for row in rows:
+                report.setdefault(row.task, {})[name] = row
+        return report
+
+
+class LinearPolicy(Policy):
+    """The ``nn.Linear`` twin for the baselines: same architecture and sizes, ordinary layers.
+
+    ``task`` arguments are accepted and ignored, so the runner calls both policies alike;
+    ``num_tasks`` likewise (nothing here is planned per task).
+    """
+
+    def __init__(self, config: PolicyConfig, num_tasks: int | None = None) -> None:
+        super().__init__(config, linear_factory, None)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Everything: a plain network has no task-specific part."""
+        return list(self.parameters())
+
+
+class History:
+    """One rollout's rolling window of observation features and pending chunk predictions.
+
+    ``push`` the newest step's features, then ``policy.act(history, task)``. With chunks, the
+    chunks predicted at the last ``chunk`` steps each hold a prediction for the current step;
+    ``ensemble`` averages them (temporal ensembling as in ACT).
+    """
+
+    def __init__(self, language: Tensor, length: int, chunk: int) -> None:
+        self.language = language
+        self.steps: deque[dict[str, Tensor]] = deque(maxlen=length)
+        self.step = -1  # index of the newest observation in the episode
+        self.chunk = chunk
+        self.predictions: dict[int, Tensor] = {}  # step it was made at -> chunk (chunk, 7)
+
+    def push(self, proprio: Tensor | np.ndarray, agentview: Tensor | np.ndarray,
+             eye_in_hand: Tensor | np.ndarray) -> None:
+        """Append one step's features: proprio (9,), each camera (F,) or (16, F)."""
+        raw = {"proprio": proprio, "agentview": agentview, "eye_in_hand": eye_in_hand}
+        self.steps.append({k: torch.as_tensor(v, dtype=torch.float32) for k, v in raw.items()})
+        self.step += 1
+
+    def batch(self) -> dict[str, Tensor]:
+        """The window as a batch of one episode."""
+        batch = {k: torch.stack([s[k] for s in self.steps])[None] for k in self.steps[0]}
+        return {"language": self.language[None], **batch}
+
+    def ensemble(self, chunk: Tensor, decay: float) -> Tensor:
+        """Record the chunk predicted now; the weighted mean of all predictions for the newest step."""
+        self.predictions[self.step] = chunk
+        self.predictions = {s: p for s, p in self.predictions.items() if self.step - s < self.chunk}
+        made = sorted(self.predictions)  # oldest first, as ACT weights them
+        actions = torch.stack([self.predictions[s][self.step - s] for s in made])
+        weights = torch.exp(-decay * torch.arange(len(made), dtype=torch.float32))
+        return ((weights[:, None] * actions).sum(0) / weights.sum()).clamp(-1.0, 1.0)
+
+
+def _read_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise T2SError(f"no policy checkpoint at {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # unpickling, truncation, foreign objects: all mean "not ours"
+        raise T2SError(f"cannot read {path} as a policy checkpoint: {error}") from error
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise T2SError(f"{path} is not a t2s policy checkpoint (format {CHECKPOINT_FORMAT})")
+    return data["state_dict"]
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
