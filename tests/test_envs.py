@@ -7,7 +7,7 @@ import pytest
 
 from t2s import T2SError
 from t2s.envs import make_env
-from t2s.envs.suites import PAPER_SUITES, available_suites, get_task, list_tasks, parse_task_ids
+from t2s.envs.suites import PAPER_SUITES, evaluation_init_states, available_suites, get_task, list_tasks, parse_task_ids
 
 PROPRIO_SHAPES = {"robot0_joint_pos": (7,), "robot0_gripper_qpos": (2,), "robot0_eef_pos": (3,), "robot0_eef_quat": (4,)}
 
@@ -146,8 +146,24 @@ def test_two_envs_in_one_process_render_independently(camera_env):
     env.reset(seed=5)
     state = env.get_state()
     before = env.set_state(state)["agentview_image"].copy()
-    other = make_env("libero_goal", 0, image_size=64, render_profile="upstream")
-    other.reset(seed=0)
+    other = make_env("libero_object", 1, image_size=64, render_profile="upstream")
+    other_state = evaluation_init_states("libero_object", 1)[0]
+    fresh = other.set_state(other_state)["agentview_image"].copy()  # no reset yet: no site markers
+    assert np.array_equal(fresh, other.reset_to(other_state)["agentview_image"])
     assert np.array_equal(before, env.set_state(state)["agentview_image"])
     other.close()
     assert np.array_equal(before, env.set_state(state)["agentview_image"])
+
+
+def test_fixture_layout_follows_the_reset_seed():
+    """libero_goal places its cabinet, stove and rack at reset, outside the MuJoCo state."""
+    with make_env("libero_goal", 0, image_size=64, render_profile="fast") as env:
+        state = evaluation_init_states("libero_goal", 0)[0]
+        first = env.reset_to(state, seed=1)
+        layout = env.fixture_layout()
+        env.reset_to(state, seed=2)
+        assert not np.array_equal(layout, env.fixture_layout())
+        again = env.reset_to(state, seed=1)
+        assert np.array_equal(layout, env.fixture_layout())
+        for key in first:
+            assert np.array_equal(first[key], again[key]), key

@@ -73,6 +73,9 @@ class LiberoEnv:
         with contextlib.redirect_stdout(io.StringIO()):
             self._wrapper = ControlEnv(**kwargs)
         apply_render_profile(self._wrapper.env, config.render_profile)
+        # robosuite shows its site markers (e.g. the green grip site) until the first
+        # reset; hide them now so a set_state right after creation renders like any other.
+        self.raw.visualize(vis_settings={vis: False for vis in self.raw._visualizations})
 
     # -- properties -----------------------------------------------------------------
     @property
@@ -102,10 +105,24 @@ class LiberoEnv:
         self._forget_gripper_command()
         return obs
 
-    def reset_to(self, state: np.ndarray) -> dict:
-        """A new episode from a flattened MuJoCo state (e.g. an evaluation init state)."""
-        self.reset()
+    def reset_to(self, state: np.ndarray, seed: int = 0) -> dict:
+        """A new episode from a flattened MuJoCo state (e.g. an evaluation init state).
+
+        The seed matters: the reset places LIBERO's fixtures (see :meth:`fixture_layout`),
+        which the state does not contain.
+        """
+        self.reset(seed=seed)
         return self.set_state(state)
+
+    def fixture_layout(self) -> np.ndarray:
+        """Poses (nbody × 7: pos, quat) of the bodies as the last reset placed them.
+
+        LIBERO places its fixtures (cabinet, stove, wine rack: up to ~2 cm) by editing the
+        model, not the MuJoCo state, so a flattened state alone does not fix the scene.
+        ``reset(seed)`` reproduces both; demos record this layout to check their replays.
+        """
+        model = self.sim.model
+        return np.concatenate([model.body_pos, model.body_quat], axis=1).copy()
 
     def _forget_gripper_command(self) -> None:
         """Start each episode with the gripper command a freshly built env has.
