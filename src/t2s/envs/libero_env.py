@@ -101,9 +101,27 @@ class LiberoEnv:
         if seed is not None:
             np.random.seed(seed)
         self.make_gl_current()
+        self._unplace_fixtures()
         obs = self._wrapper.reset()
         self._forget_gripper_command()
         return obs
+
+    def _unplace_fixtures(self) -> None:
+        """Put the fixtures back at the origin, where a freshly built model has them.
+
+        LIBERO samples objects that start on a fixture's region (the bowl on the stove or
+        in the drawer) at ``fixture_pos + R(fixture_quat) @ site_xpos``, reading the site
+        from the simulator as if the fixture still stood at the origin. That holds for a
+        rebuilt model only: without the rebuild the sites are where the last episode put
+        the fixture, so such objects were dropped from twice the height and twice the
+        distance (libero_spatial task 7: off the table, every seed), and the placement
+        depended on the previous episode.
+        """
+        model = self.sim.model
+        for fixture in self.raw.fixtures_dict.values():
+            body = model.body_name2id(fixture.root_body)
+            model.body_pos[body] = 0.0
+            model.body_quat[body] = (1.0, 0.0, 0.0, 0.0)
 
     def reset_to(self, state: np.ndarray, seed: int = 0) -> dict:
         """A new episode from a flattened MuJoCo state (e.g. an evaluation init state).

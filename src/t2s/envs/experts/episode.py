@@ -14,7 +14,8 @@ class ExpertEpisode:
     ``states[t]`` is the flattened MuJoCo state *before* ``actions[t]`` is applied, so
     replaying ``states`` reproduces the observations the policy would have seen.
     ``proprio`` holds what the rollout observed at each state (keys as in LIBERO's
-    obs group: joint_states, gripper_states, ee_pos, ee_ori), used to check replays.
+    obs group: joint_states, gripper_states, ee_pos; plus ee_quat, the eef quaternion, where
+    LIBERO's ee_ori is axis-angle), used to check replays.
     """
 
     seed: int

@@ -1,0 +1,104 @@
+"""Scripted experts on the real simulator: they succeed, record consistently, bench reports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from t2s.envs.experts import make_expert, rollout_expert, sample_placement, settle
+from t2s.envs.experts.bench import episode_seed
+from t2s.envs.experts.pick_place import pick_place_goal
+from t2s.envs.experts.scene import Scene
+from t2s.envs.libero_env import make_env
+
+PICK_PLACE_CASES = [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8)]
+
+
+@pytest.mark.parametrize(("suite", "task_id"), PICK_PLACE_CASES)
+def test_pick_place_expert_succeeds(suite: str, task_id: int) -> None:
+    with make_env(suite, task_id, cameras=False) as env:
+        for e in range(2):
+            ep = rollout_expert(env, seed=episode_seed(7, task_id, e), max_steps=400)
+            assert ep.success, ep.failure_reason
+            assert env.success()
+            assert ep.states.shape == (ep.num_steps, env.get_state().shape[0])
+            assert ep.actions.shape == (ep.num_steps, 7)
+            assert np.all(np.abs(ep.actions) <= 1.0)
+            np.testing.assert_array_equal(ep.states[0], ep.init_state)
+            assert {k: v.shape[1] for k, v in ep.proprio.items()} == {
+                "joint_states": 7, "gripper_states": 2, "ee_pos": 3, "ee_quat": 4}
+
+
+def test_rollout_is_deterministic_and_settled() -> None:
+    """Same seed, same episode whatever ran before; the recorded start is at rest."""
+    with make_env("libero_object", 0, cameras=False) as env:
+        a = rollout_expert(env, seed=3, max_steps=30)
+        rollout_expert(env, seed=4, max_steps=30)
+        b = rollout_expert(env, seed=3, max_steps=30)
+        np.testing.assert_array_equal(a.init_state, b.init_state)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        model = env.sim.model
+        qvel = a.init_state[1 + model.nq :]
+        for name, obj in env.raw.objects_dict.items():
+            start, end = model.get_joint_qvel_addr(obj.joints[-1])
+            # objects have landed before recording starts
+            assert np.abs(qvel[start:end]).max() < 0.05, name
+
+
+def test_unusable_placement_is_detected() -> None:
+    """A goal object that ends on the floor, out of reach, makes a placement unusable."""
+    with make_env("libero_spatial", 0, cameras=False) as env:
+        used, _, usable = sample_placement(env, 4000)
+        assert used == 4000 and usable  # a good placement is kept as sampled
+        env.reset(seed=4000)
+        joint = env.raw.objects_dict["akita_black_bowl_1"].joints[-1]
+        env.sim.data.set_joint_qpos(joint, np.array([1.2, 1.2, 0.05, 1.0, 0.0, 0.0, 0.0]))
+        env.sim.forward()
+        _, usable = settle(env)
+        assert not usable
+
+
+def test_goal_dispatch() -> None:
+    """Pick-and-place is read from the goal; drawers and table regions are not."""
+    with make_env("libero_goal", 9, cameras=False) as env:
+        scene = Scene(env)
+        goal = pick_place_goal(scene, scene.goal()[0])
+        assert (goal.obj, goal.relation, goal.dest) == ("wine_bottle_1", "on", "wine_rack_1_top_region")
+        for pred, expected in (
+            (("in", ("akita_black_bowl_1", "wooden_cabinet_1_top_region")), None),
+            (("on", ("plate_1", "main_table_stove_front_region")), None),
+            (("open", ("wooden_cabinet_1_middle_region",)), None),
+        ):
+            from t2s.envs.experts.scene import Predicate
+
+            assert pick_place_goal(scene, Predicate(*pred)) is expected
+        assert make_expert(env).name.startswith("pick_place(wine_bottle_1")
+
+
+def test_bench_json_schema(cli, tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    res = cli("experts", "bench", "--suite", "libero_object", "--tasks", "1",
+              "--episodes", "1", "--seed", "5", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert report["suite"] == "libero_object" and report["seed"] == 5
+    (task,) = report["tasks"]
+    assert task["task_id"] == 1 and task["episodes"] == 1
+    assert task["language"] == "pick up the cream cheese and place it in the basket"
+    assert isinstance(task["successes"], int) and isinstance(task["mean_steps"], float)
+    assert task["success_rate"] == task["successes"] / task["episodes"]
+    assert "cream cheese" in res.stdout
+
+
+def test_bench_rejects_bad_tasks(cli) -> None:
+    res = cli("experts", "bench", "--suite", "libero_object", "--tasks", "42", "--episodes", "1")
+    assert res.returncode == 2
+    assert "out of range" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_episode_seeds_are_distinct() -> None:
+    seeds = {episode_seed(0, t, e) for t in range(10) for e in range(50)}
+    assert len(seeds) == 500
+    assert episode_seed(0, 1, 2) == episode_seed(0, 1, 2)
