@@ -37,6 +37,7 @@ import t2s
 from t2s import T2SError
 from t2s.files import atomic_path, save_npz, write_text
 from t2s.data.hdf5 import FILE_SUFFIX, Demo, DemoFile, FileMeta, merge_demo_files, write_demo_file
+from t2s.envs.experts.bench import episode_seed
 from t2s.envs.render_profiles import check_render_profile
 from t2s.provenance import provenance
 from t2s.envs.suites import TaskSpec, get_task
@@ -85,11 +86,6 @@ class GenerateReport:
     files: list[Path] = field(default_factory=list)
     stage1_s: float = 0.0  # wall time of the rollouts
     stage2_s: float = 0.0  # wall time of rendering and writing the final files
-
-
-def episode_seed(seed: int, task_id: int, attempt: int) -> int:
-    """The placement seed of one attempt: distinct per (dataset seed, task, attempt)."""
-    return int(np.random.SeedSequence([seed, task_id, attempt]).generate_state(1)[0])
 
 
 def demo_file_path(out_dir: Path, task: TaskSpec) -> Path:

@@ -39,13 +39,9 @@ def _benchmark(suite: str):
     # The package prints an "[info]" line per benchmark instance; keep our output clean.
     from libero.libero import benchmark
 
-    known = benchmark.get_benchmark_dict()
-    if suite not in known:
-        raise T2SError(
-            f"unknown suite {suite!r}; choose one of: {', '.join(available_suites())}"
-        )
+    check_suite(suite)
     with contextlib.redirect_stdout(io.StringIO()):
-        return known[suite]()
+        return benchmark.get_benchmark_dict()[suite]()
 
 
 def available_suites() -> list[str]:
@@ -65,7 +61,7 @@ def check_suite(suite: str) -> str:
 
 
 def num_tasks(suite: str) -> int:
-    return _benchmark(check_suite(suite)).n_tasks
+    return _benchmark(suite).n_tasks
 
 
 def get_task(suite: str, task_id: int) -> TaskSpec:
