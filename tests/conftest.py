@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -23,3 +24,17 @@ def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="session")
 def cli():
     return run_cli
+
+
+#: The small real dataset the feature, training and evaluation tests share.
+SMALL_SUITE, SMALL_TASK, SMALL_SIZE, SMALL_DEMOS = "libero_goal", 8, 64, 2
+
+
+@pytest.fixture(scope="session")
+def small_demos(tmp_path_factory) -> Path:
+    """Two real demos of libero_goal task 8 ("put the bowl on the plate"), 64×64 images."""
+    from t2s.data.generate import DatasetSpec, GenerateRequest, generate
+
+    out = tmp_path_factory.mktemp("small_demos")
+    generate(GenerateRequest(SMALL_SUITE, [SMALL_TASK], SMALL_DEMOS, out, DatasetSpec(image_size=SMALL_SIZE)))
+    return out

@@ -9,6 +9,8 @@ a crashed or killed run leaves at most stray ``*.tmp-<pid>`` files, which are ig
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -70,3 +72,23 @@ def _fsync_dir(path: Path) -> None:
     """Make the rename itself durable (a power cut right after it keeps the new name)."""
     with contextlib.suppress(OSError):
         _fsync(path)
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes, memoised per (path, size, mtime).
+
+    Identities and cache keys hash the bytes themselves, not a name or version, so an edited
+    weights file or a regenerated dataset is never mistaken for the one a cache was built
+    from; the memo keeps that from costing a re-read every time it is asked.
+    """
+    stat = path.stat()
+    return _sha256(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
-from t2s.cli import demos, envs, experts
+from t2s.cli import demos, envs, experts, features, train
 
 app = typer.Typer(
     help="T2S: lifelong robot imitation learning on LIBERO.",
@@ -21,6 +21,9 @@ app = typer.Typer(
 app.add_typer(envs.app, name="envs")
 app.add_typer(experts.app, name="experts")
 app.add_typer(demos.app, name="demos")
+app.add_typer(features.app, name="features")
+app.command("train")(train.train)
+app.command("eval")(train.evaluate)
 
 console = Console()
 

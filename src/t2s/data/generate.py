@@ -35,12 +35,13 @@ from tqdm import tqdm
 
 import t2s
 from t2s import T2SError
-from t2s.files import atomic_path, save_npz, write_text
 from t2s.data.hdf5 import FILE_SUFFIX, Demo, DemoFile, FileMeta, merge_demo_files, write_demo_file
 from t2s.envs.experts.bench import episode_seed
+from t2s.envs.libero_env import OBS_SOURCES
 from t2s.envs.render_profiles import check_render_profile
-from t2s.provenance import provenance
 from t2s.envs.suites import TaskSpec, get_task
+from t2s.files import atomic_path, save_npz, write_text
+from t2s.provenance import provenance
 
 MANIFEST = "t2s_demos.json"
 PARTIAL_DIR = "_partial"
@@ -241,25 +242,16 @@ def _restore_layout(env, seed: int, layout: np.ndarray, source: Path) -> None:
         )
 
 
-#: Where each stored observation comes from in a robosuite observation.
-_OBS_SOURCES = {
-    "agentview_rgb": "agentview_image",
-    "eye_in_hand_rgb": "robot0_eye_in_hand_image",
-    "joint_states": "robot0_joint_pos",
-    "gripper_states": "robot0_gripper_qpos",
-    "ee_pos": "robot0_eef_pos",
-    "eef_quat": "robot0_eef_quat",
-}
 
 
 def render_demo(env, states: np.ndarray, actions: np.ndarray, proprio: dict[str, np.ndarray]) -> Demo:
     """Observations for ``states`` (``obs[t]`` from ``states[t]``), checked against the rollout."""
     import robosuite.utils.transform_utils as T
 
-    frames: dict[str, list[np.ndarray]] = {k: [] for k in _OBS_SOURCES}
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in OBS_SOURCES}
     for state in states:
         o = env.set_state(state)
-        for key, src in _OBS_SOURCES.items():
+        for key, src in OBS_SOURCES.items():
             frames[key].append(np.array(o[src]))
     obs = {k: np.stack(v) for k, v in frames.items()}
     quat = obs.pop("eef_quat")

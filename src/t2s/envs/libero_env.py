@@ -35,6 +35,18 @@ class EnvConfig:
     render_profile: str = "fast"
 
 
+#: Where each observation of a LIBERO demo file comes from in a robosuite observation
+#: (demos, features and evaluation all read observations through this one table).
+OBS_SOURCES = {
+    "agentview_rgb": "agentview_image",
+    "eye_in_hand_rgb": "robot0_eye_in_hand_image",
+    "joint_states": "robot0_joint_pos",
+    "gripper_states": "robot0_gripper_qpos",
+    "ee_pos": "robot0_eef_pos",
+    "eef_quat": "robot0_eef_quat",
+}
+
+
 def _import_robosuite() -> None:
     """Import robosuite after the GL back-end is chosen, with t2s's conventions set."""
     configure_gl()

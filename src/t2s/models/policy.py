@@ -32,7 +32,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal, Self
@@ -219,12 +219,28 @@ class Policy(nn.Module):
         The newest step's chunk is sampled (GMM, as LIBERO evaluates; ``greedy``: the
         likeliest mode's mean) and ensembled with the earlier chunks' predictions for it.
         """
-        if not history.steps:
-            raise T2SError("act(): the history holds no observation; push() the current one first")
+        return self.act_batch([history], task, greedy)[0]
+
+    @torch.no_grad()
+    def act_batch(self, histories: Sequence[History], task: int, greedy: bool = False) -> Tensor:
+        """``act`` for several rollouts in one forward: actions ``(len(histories), 7)``.
+
+        Shorter windows are padded at the end: a step never sees later steps, so the
+        padding cannot change any real step's output.
+        """
+        if not histories or any(not h.steps for h in histories):
+            raise T2SError("act(): a history holds no observation; push() the current one first")
+        lengths = [len(h.steps) for h in histories]
+        windows = [h.batch() for h in histories]
+        longest = max(lengths)
+        batch = {k: torch.cat([_pad_steps(w[k], longest) if k != "language" else w[k] for w in windows])
+                 for k in windows[0]}
         with _eval_mode(self):
-            out = self(history.batch(), task)
-        chunk = self.head.predict({k: v[:, -1] for k, v in out.items()}, greedy)[0]
-        return history.ensemble(chunk.float().cpu(), self.config.ensemble_decay)
+            out = self(batch, task)
+        newest = torch.tensor(lengths) - 1
+        rows = torch.arange(len(histories))
+        chunks = self.head.predict({k: v[rows, newest] for k, v in out.items()}, greedy).float().cpu()
+        return torch.stack([h.ensemble(c, self.config.ensemble_decay) for h, c in zip(histories, chunks)])
 
     def new_history(self, language: Tensor | np.ndarray) -> History:
         """An empty rollout history for the instruction embedding ``language`` (384,)."""
@@ -400,6 +416,11 @@ class History:
         actions = torch.stack([self.predictions[s][self.step - s] for s in made])
         weights = torch.exp(-decay * torch.arange(len(made), dtype=torch.float32))
         return ((weights[:, None] * actions).sum(0) / weights.sum()).clamp(-1.0, 1.0)
+
+
+def _pad_steps(x: Tensor, steps: int) -> Tensor:
+    """Repeat the last step of ``x`` (1, T, ...) up to ``steps`` steps."""
+    return torch.cat([x, x[:, -1:].expand(-1, steps - x.shape[1], *x.shape[2:])], dim=1)
 
 
 def _read_checkpoint(path: str | Path) -> dict[str, Any]:

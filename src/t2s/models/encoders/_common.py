@@ -1,34 +1,11 @@
-"""Helpers shared by the frozen encoders: content hashes for identities, the cache root."""
+"""Helpers shared by the frozen encoders."""
 
 from __future__ import annotations
 
 import contextlib
-import functools
-import hashlib
 from collections.abc import Iterator
-from pathlib import Path
 
 import torch
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes, memoised per (path, size, mtime).
-
-    Identities hash the weights themselves, not just a package version, so a reinstalled or
-    edited weights file can never be mistaken for the one a cache was built with; the memo
-    keeps that from costing a re-read of ~90 MB every time an encoder is built.
-    """
-    stat = path.stat()
-    return _sha256(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
-
-
-@functools.lru_cache(maxsize=8)
-def _sha256(path: str, size: int, mtime_ns: int) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @contextlib.contextmanager

@@ -1,0 +1,60 @@
+"""`t2s features ...`: build and inspect the frozen-encoder feature cache of a demo dataset."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="Frozen-encoder features of every demo frame, computed once.", no_args_is_help=True)
+console = Console()
+
+DATA = typer.Option(..., "--data", "-d", help="A *_demo.hdf5 file or a directory of them.")
+CACHE = typer.Option(None, "--cache", help="Cache directory (default: <data dir>/features).")
+VISION = typer.Option("pooled", "--vision", help="Vision feature form: pooled (1280) or map (16x1280).")
+
+
+@app.command()
+def build(data: Path = DATA, cache: Path = CACHE, vision: str = VISION,
+          batch_size: int = typer.Option(64, "--batch-size", help="Images per encoder call.")) -> None:
+    """Encode every frame of every demo (resumable; complete caches are kept)."""
+    from tqdm import tqdm
+
+    from t2s.data.features import Encoders, build_features, open_features
+
+    bars: list[tqdm] = []
+
+    def progress(name: str, demos: int):
+        bars.append(tqdm(total=demos, desc=name.removesuffix("_demo.hdf5")[:40], unit="demo"))
+        return bars[-1].update
+
+    start = time.perf_counter()
+    results = build_features(data, cache, Encoders(vision_form=vision, batch_size=batch_size), progress)
+    for bar in bars:
+        bar.close()
+    built = sum(now for _, now in results)
+    _table([open_features(path) for path, _ in results], f"{built} built, {len(results) - built} already cached "
+           f"in {time.perf_counter() - start:.0f} s")
+
+
+@app.command()
+def info(data: Path = DATA, cache: Path = CACHE, vision: str = VISION) -> None:
+    """Show the cached features of a dataset (an error names any file still to build)."""
+    from t2s.data.features import load_features
+
+    _table(load_features(data, cache, vision), "")
+
+
+def _table(features, caption: str) -> None:
+    from t2s.data.features import describe
+
+    rows = describe(features)
+    table = Table(caption=caption)
+    for column in ("task", "demos", "steps", "feature", "MB"):
+        table.add_column(column, justify="left" if column == "task" else "right")
+    for row in rows:
+        table.add_row(row["task"], str(row["demos"]), str(row["steps"]), row["feature"], f"{row['MB']:.1f}")
+    console.print(table)

@@ -1,0 +1,100 @@
+"""`t2s train` and `t2s eval`: one task, behaviour cloning from cached features, then rollouts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from t2s import T2SError
+
+console = Console()
+
+
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """``section.field=value`` strings (e.g. ``train.epochs=5``) as ``with_overrides`` arguments."""
+    import json
+
+    sections: dict[str, dict] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot or section not in ("policy", "train", "eval"):
+            raise T2SError(f"--set {item!r}: write section.field=value with section policy, train or eval "
+                           "(e.g. --set train.epochs=5)")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # plain strings need no quotes: --set policy.head=mse
+        sections.setdefault(section, {})[name] = value
+    return sections
+
+
+def train(
+    suite: str = typer.Option(..., "--suite", "-s", help="libero_object, libero_goal, libero_spatial, ..."),
+    task: int = typer.Option(..., "--task", "-t", help="Task id within the suite."),
+    data: Path = typer.Option(..., "--data", "-d", help="Demo directory with a built feature cache."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory to create."),
+    profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
+    seed: int = typer.Option(0, "--seed", help="Seeds initial values, batch order and evaluation."),
+    overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a policy already in --out."),
+) -> None:
+    """Train one task's T2S policy by behaviour cloning on cached features."""
+    from tqdm import tqdm
+
+    from t2s.envs.suites import check_suite
+    from t2s.lifelong.config import profile as get_profile
+    from t2s.lifelong.single_task import train_single
+
+    check_suite(suite)
+    config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
+    bar = tqdm(total=config.train.epochs, desc=f"{suite} task {task}", unit="epoch")
+
+    def progress(stats) -> None:
+        bar.set_postfix(loss=f"{stats.loss:.3f}")
+        bar.update(1)
+
+    run = train_single(suite, task, data, out, config, overwrite, progress)
+    bar.close()
+    console.print(
+        f"trained {run['demos']} demos ({run['windows']} windows) for {config.train.epochs} epochs in "
+        f"{run['train_seconds']:.0f} s; final loss {run['train'][-1]['loss']:.3f}; policy in {out}. "
+        f"Next: t2s eval {out}"
+    )
+
+
+def evaluate(
+    run: Path = typer.Argument(..., help="A run directory made by `t2s train`."),
+    episodes: int = typer.Option(None, "--episodes", "-n", help="Evaluation episodes (default: the profile's)."),
+    workers: int = typer.Option(None, "--workers", "-w", help="Env processes (default: the profile's)."),
+    seed: int = typer.Option(None, "--seed", help="Evaluation seed (default: the run's)."),
+    render_profile: str = typer.Option(None, "--render-profile", help="Must match the demos' (default: theirs)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing eval.json."),
+) -> None:
+    """Roll the run's policy from the suite's evaluation init states and report the success rate."""
+    from tqdm import tqdm
+
+    from t2s.data.hdf5 import check_same_render_profile
+    from t2s.lifelong.single_task import evaluate_single, read_run
+
+    stored = read_run(run)
+    if render_profile is not None:
+        check_same_render_profile(stored["render_profile"], render_profile)
+    bar = tqdm(total=episodes, desc="evaluation", unit="episode")
+    wins = []
+
+    def on_episode(result) -> None:
+        wins.append(result.success)
+        bar.set_postfix(success=f"{sum(wins)}/{len(wins)}")
+        bar.update(1)
+
+    report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode)
+    bar.close()
+    failures = [f"{r['episode']}: {r['failure']}" for r in report["results"] if not r["success"]]
+    console.print(
+        f"{report['suite']} task {report['task_id']}: {report['successes']}/{report['episodes']} "
+        f"({report['success_rate']:.0%}) in {report['eval_seconds']:.0f} s; written to {run / 'eval.json'}"
+        + (f"\nfailed episodes: {', '.join(failures)}" if failures else "")
+    )

@@ -1,0 +1,88 @@
+"""Training windows over cached features: what a behaviour-cloning step sees.
+
+A sample is a window of up to ``history`` consecutive steps of one demo starting at any
+step (as LIBERO's SequenceDataset with end padding): step i of the window sits at temporal
+position i, as the newest step of a rolling rollout history does. Each step's target is
+the chunk of the next ``chunk`` actions from that step. Steps and chunk entries past the
+demo's end are padded (by repeating the last real value) and masked out of the loss.
+
+Batches are gathered with NumPy fancy indexing straight from the (memory-mapped) cache, so
+an epoch costs no per-sample Python and no DataLoader workers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from t2s import T2SError
+from t2s.data.features import CAMERAS, TaskFeatures
+
+
+class WindowDataset:
+    """Every window of every demo of some cached tasks; ``batches`` yields shuffled batches.
+
+    ``tasks`` maps the policy's task index to that task's features (several for multitask
+    training or replay); each sample carries its task index in ``task``.
+    """
+
+    def __init__(self, tasks: dict[int, TaskFeatures], history: int, chunk: int) -> None:
+        if not tasks:
+            raise T2SError("a training dataset needs at least one task's features")
+        self.tasks = tasks
+        self.history, self.chunk = history, chunk
+        rows = []  # (task index, global step index, last step index of its demo)
+        for task, features in tasks.items():
+            starts = features.episode_starts
+            ends = starts + np.asarray(features.lengths) - 1
+            for start, end in zip(starts, ends):
+                steps = np.arange(start, end + 1)
+                rows.append(np.stack([np.full_like(steps, task), steps, np.full_like(steps, end)], axis=1))
+        self.index = np.concatenate(rows)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batches(self, batch_size: int, rng: np.random.Generator, drop_last: bool = False) -> Iterator[dict[str, Tensor]]:
+        """One epoch: every window once, in an order drawn from ``rng``."""
+        order = rng.permutation(len(self))
+        stop = len(order) - (len(order) % batch_size if drop_last else 0)
+        for first in range(0, stop, batch_size):
+            yield self.gather(order[first : first + batch_size])
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, Tensor]:
+        """One batch drawn with replacement (replay memories)."""
+        return self.gather(rng.integers(0, len(self), batch_size))
+
+    def gather(self, rows: Sequence[int] | np.ndarray) -> dict[str, Tensor]:
+        """The windows ``rows`` of ``index`` as one batch (task ids may differ within it)."""
+        picked = self.index[np.asarray(rows)]
+        tasks = np.unique(picked[:, 0])
+        if len(tasks) == 1:
+            return self._gather_task(tasks[0], picked)
+        where = [np.flatnonzero(picked[:, 0] == t) for t in tasks]
+        parts = [self._gather_task(t, picked[w]) for t, w in zip(tasks, where)]
+        order = np.argsort(np.concatenate(where))  # back to the order asked for
+        return {k: torch.cat([p[k] for p in parts])[order] for k in parts[0]}
+
+    def _gather_task(self, task: int, rows: np.ndarray) -> dict[str, Tensor]:
+        features = self.tasks[int(task)]
+        start, end = rows[:, 1:2], rows[:, 2:3]
+        steps = start + np.arange(self.history)[None]  # (B, T)
+        step_mask = steps <= end
+        steps = np.minimum(steps, end)
+        targets = steps[:, :, None] + np.arange(self.chunk)[None, None]  # (B, T, C)
+        target_mask = (targets <= end[:, :, None]) & step_mask[:, :, None]
+        targets = np.minimum(targets, end[:, :, None])
+        batch = {cam: torch.from_numpy(np.asarray(getattr(features, cam)[steps], dtype=np.float32)) for cam in CAMERAS}
+        return {
+            "language": torch.from_numpy(np.repeat(features.language[None], len(rows), axis=0)),
+            "proprio": torch.from_numpy(features.proprio[steps]),
+            **batch,
+            "actions": torch.from_numpy(features.actions[targets]),
+            "mask": torch.from_numpy(target_mask),
+            "task": torch.full((len(rows),), int(task), dtype=torch.long),
+        }

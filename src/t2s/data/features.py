@@ -1,0 +1,299 @@
+"""The feature cache: frozen-encoder features of every frame of every demo, computed once.
+
+Training never decodes an image: it reads what ``t2s features build`` wrote here. One
+directory per demo file and encoder, named by a key that hashes the file's bytes and the
+encoders' identities, so a regenerated dataset or a changed encoder can never be read
+stale (it simply has another key)::
+
+    <cache>/<task name>-<key>/
+        meta.json           format, key, source file + sha256, encoder identities, instruction,
+                            suite/task id, render profile, demo lengths
+        agentview.npy       (steps, *feature shape) float16, memory-mapped
+        eye_in_hand.npy     same, the wrist camera
+        proprio.npy         (steps, 9) float32: joint_states 7 + gripper_states 2
+        actions.npy         (steps, 7) float32
+        language.npy        (384,) float32: the instruction's embedding
+
+All demos of a file are concatenated; ``meta["lengths"]`` splits them. The cache of one
+file is built under ``<name>.partial`` and renamed into place when complete, so a
+directory without that suffix is always whole; a killed build resumes at the first demo
+whose features were not yet flushed (``progress.json``).
+
+The instruction that is embedded is the benchmark's wording of the task (``TaskSpec``), as
+LIBERO's lifelong code conditions its policies, not the BDDL file's shorter phrasing that
+demo files store; files of unknown tasks fall back to the file's own instruction.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from hashlib import sha256
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import t2s
+from t2s import T2SError
+from t2s.data.hdf5 import DemoFile, FileMeta, find_demo_files
+from t2s.files import atomic_path, file_sha256, write_text
+
+CACHE_FORMAT = "t2s-features/1"
+CAMERAS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
+PROPRIO_KEYS = ("joint_states", "gripper_states")
+CACHE_DIR_NAME = "features"
+PARTIAL_SUFFIX = ".partial"
+
+
+@dataclass(frozen=True)
+class TaskFeatures:
+    """One demo file's cached features; the camera arrays are memory-mapped float16."""
+
+    path: Path
+    meta: dict[str, Any]
+    agentview: np.ndarray
+    eye_in_hand: np.ndarray
+    proprio: np.ndarray
+    actions: np.ndarray
+    language: np.ndarray
+
+    @property
+    def instruction(self) -> str:
+        return self.meta["instruction"]
+
+    @property
+    def lengths(self) -> list[int]:
+        return self.meta["lengths"]
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+
+    @property
+    def render_profile(self) -> str:
+        return self.meta["render_profile"]
+
+    @property
+    def suite(self) -> str | None:
+        return self.meta["suite"]
+
+    @property
+    def task_id(self) -> int | None:
+        return self.meta["task_id"]
+
+    @property
+    def disk_bytes(self) -> int:
+        return sum(p.stat().st_size for p in self.path.iterdir())
+
+
+@dataclass(frozen=True)
+class Encoders:
+    """The frozen encoders a cache is built with (built lazily: loading them takes seconds)."""
+
+    vision_form: str = "pooled"
+    batch_size: int = 64
+
+    def vision(self, image_size: int):
+        from t2s.models.encoders import VisionEncoder
+
+        return VisionEncoder(form=self.vision_form, image_size=image_size)
+
+    @staticmethod
+    def language():
+        from t2s.models.encoders import LanguageEncoder
+
+        return LanguageEncoder()
+
+
+def default_cache_dir(data: Path) -> Path:
+    """``<data dir>/features``: the cache sits next to the demos it was computed from."""
+    data = Path(data)
+    return (data if data.is_dir() else data.parent) / CACHE_DIR_NAME
+
+
+def cache_key(file_hash: str, vision_identity: str, language_identity: str) -> str:
+    text = "\n".join([CACHE_FORMAT, file_hash, vision_identity, language_identity])
+    return sha256(text.encode()).hexdigest()[:16]
+
+
+def task_instruction(meta: FileMeta, path: Path) -> tuple[str, str | None, int | None]:
+    """(instruction to embed, suite, task id) for a demo file: the benchmark's wording if known."""
+    from t2s.envs.suites import PAPER_SUITES, get_task, list_tasks
+
+    suite, task_id = meta.extras.get("t2s_suite"), meta.extras.get("t2s_task_id")
+    if suite is not None and task_id is not None:
+        return get_task(suite, int(task_id)).language, str(suite), int(task_id)
+    name = path.name.removesuffix("_demo.hdf5")
+    for candidate in PAPER_SUITES:  # official files: find the task by its file name
+        for task in list_tasks(candidate):
+            if task.name == name:
+                return task.language, candidate, task.task_id
+    return meta.language, None, None
+
+
+# -- building ---------------------------------------------------------------------------
+def build_features(
+    data: Path,
+    cache_dir: Path | None = None,
+    encoders: Encoders = Encoders(),
+    progress: Callable[[str, int], Any] | None = None,
+) -> list[tuple[Path, bool]]:
+    """Build (or finish) the cache of every demo file under ``data``.
+
+    Returns ``(cache path, built now)`` per file; already complete caches are kept as they
+    are. ``progress(file name, demos)`` is called with each file's demo count before it
+    starts and returns a callable advanced by one per demo (e.g. a tqdm bar's update).
+    """
+    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(data)
+    vision, language = None, None
+    done = []
+    for file in find_demo_files(data):
+        with DemoFile(file) as demos:
+            if vision is None or vision.image_size != demos.image_size[0]:
+                vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
+            target = cache_dir / f"{file.stem.removesuffix('_demo')}-{_key(file, vision, language)}"
+            if target.is_dir():
+                done.append((target, False))
+                continue
+            tick = progress(file.name, len(demos)) if progress else (lambda n=1: None)
+            _build_one(demos, target, vision, language, encoders.batch_size, tick)
+            done.append((target, True))
+    return done
+
+
+def _key(file: Path, vision, language) -> str:
+    return cache_key(file_sha256(file), vision.identity, language.identity)
+
+
+def _build_one(demos: DemoFile, target: Path, vision, language, batch_size: int, tick: Callable) -> None:
+    partial = target.with_name(target.name + PARTIAL_SUFFIX)
+    meta = _meta(demos, target, vision, language)
+    start = _resume_point(partial, meta)
+    total = sum(meta["lengths"])
+    shape = vision.output_shape
+    mode = "r+" if start else "w+"
+    arrays = {cam: np.lib.format.open_memmap(partial / f"{cam}.npy", mode=mode, dtype=np.float16, shape=(total, *shape))
+              for cam in CAMERAS}
+    offsets = np.concatenate([[0], np.cumsum(meta["lengths"])])
+    for _ in range(start):
+        tick(1)
+    for i in range(start, len(demos)):
+        demo = demos.read(i, keys=list(CAMERAS.values()))
+        for cam, key in CAMERAS.items():
+            arrays[cam][offsets[i] : offsets[i + 1]] = vision.encode(demo.obs[key], batch_size=batch_size)
+            arrays[cam].flush()
+        write_text(partial / "progress.json", json.dumps({"key": meta["key"], "done": i + 1}))
+        tick(1)
+    del arrays
+    _write_small_arrays(demos, partial, language.encode([meta["instruction"]])[0])
+    write_text(partial / "meta.json", json.dumps(meta, indent=2) + "\n")
+    (partial / "progress.json").unlink()
+    partial.rename(target)
+
+
+def _meta(demos: DemoFile, target: Path, vision, language) -> dict[str, Any]:
+    instruction, suite, task_id = task_instruction(demos.meta, demos.path)
+    return {
+        "format": CACHE_FORMAT,
+        "key": target.name.rsplit("-", 1)[1],
+        "source": str(demos.path.resolve()),
+        "source_sha256": file_sha256(demos.path),
+        "vision": vision.identity,
+        "language": language.identity,
+        "vision_form": vision.form,
+        "instruction": instruction,
+        "file_instruction": demos.meta.language,
+        "suite": suite,
+        "task_id": task_id,
+        "render_profile": demos.meta.render_profile,
+        "image_size": list(demos.image_size),
+        "lengths": list(map(int, demos.lengths)),
+        "t2s_version": t2s.__version__,
+    }
+
+
+def _resume_point(partial: Path, meta: dict[str, Any]) -> int:
+    """Demos already flushed into ``partial`` for this very key (else start over)."""
+    progress = partial / "progress.json"
+    if progress.is_file():
+        state = json.loads(progress.read_text())
+        if state.get("key") == meta["key"] and all((partial / f"{c}.npy").is_file() for c in CAMERAS):
+            return int(state["done"])
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    return 0
+
+
+def _write_small_arrays(demos: DemoFile, partial: Path, embedding: np.ndarray) -> None:
+    read = [demos.read(i, keys=list(PROPRIO_KEYS)) for i in range(len(demos))]
+    arrays = {
+        "proprio": np.concatenate([np.concatenate([d.obs[k] for k in PROPRIO_KEYS], axis=1) for d in read]),
+        "actions": np.concatenate([d.actions for d in read]),
+        "language": embedding,
+    }
+    for name, value in arrays.items():
+        with atomic_path(partial / f"{name}.npy") as tmp, open(tmp, "wb") as f:
+            np.save(f, np.asarray(value, dtype=np.float32))
+
+
+# -- reading ----------------------------------------------------------------------------
+def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = "pooled") -> list[TaskFeatures]:
+    """The cached features of every demo file under ``data``, checked against the files.
+
+    A file without a complete cache for its current bytes and these encoders is an error
+    that says which command builds it.
+    """
+    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(data)
+    out = []
+    for file in find_demo_files(data):
+        with DemoFile(file) as demos:
+            image_size = demos.image_size[0]
+        key = cache_key(file_sha256(file), *_identities(vision_form, image_size))
+        target = cache_dir / f"{file.stem.removesuffix('_demo')}-{key}"
+        if not (target / "meta.json").is_file():
+            raise T2SError(
+                f"{file}: no feature cache for this file's current contents and the {vision_form} "
+                f"encoder in {cache_dir}; build it with `t2s features build --data {data}"
+                + (f" --vision {vision_form}`" if vision_form != "pooled" else "`")
+            )
+        out.append(open_features(target))
+    return out
+
+
+def open_features(path: Path) -> TaskFeatures:
+    """One complete cache directory, validated (shapes agree with the recorded lengths)."""
+    path = Path(path)
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+        arrays = {name: np.load(path / f"{name}.npy", mmap_mode="r" if name in CAMERAS else None)
+                  for name in (*CAMERAS, "proprio", "actions", "language")}
+    except (OSError, ValueError) as err:
+        raise T2SError(f"{path}: the feature cache is damaged ({err}); delete this directory and "
+                       "run `t2s features build` again") from None
+    if meta.get("format") != CACHE_FORMAT:
+        raise T2SError(f"{path}: not a {CACHE_FORMAT} feature cache; rebuild it with `t2s features build`")
+    total = sum(meta["lengths"])
+    bad = [f"{k} has {len(v)} rows" for k, v in arrays.items() if k != "language" and len(v) != total]
+    if bad:
+        raise T2SError(f"{path}: the demos have {total} steps but {', '.join(bad)}; delete it and rebuild")
+    return TaskFeatures(path=path, meta=meta, **arrays)
+
+
+@functools.lru_cache(maxsize=8)
+def _identities(vision_form: str, image_size: int) -> tuple[str, str]:
+    """The encoders' identities (building them loads weights: once per process)."""
+    encoders = Encoders(vision_form=vision_form)
+    return encoders.vision(image_size).identity, encoders.language().identity
+
+
+def describe(features: Sequence[TaskFeatures]) -> list[dict[str, Any]]:
+    """One summary row per cached task (for ``t2s features info``)."""
+    return [
+        {"task": f.path.name.rsplit("-", 1)[0], "demos": len(f.lengths), "steps": sum(f.lengths),
+         "feature": "x".join(map(str, f.agentview.shape[1:])), "MB": f.disk_bytes / 1e6, "path": str(f.path)}
+        for f in features
+    ]

@@ -1,0 +1,245 @@
+"""Parallel evaluation: W env processes, one batched policy in the main process.
+
+Each worker process holds one environment of the task (built once, reset between
+episodes without a rebuild) and answers ``reset``/``step`` messages with the observation
+a policy needs. The main process encodes the live envs' camera images in one encoder call
+and runs the policy once per step for all of them, so W envs cost one forward, not W.
+
+Episode i starts from the suite's evaluation init state i, reset with a seed derived from
+(run seed, task, i) — LIBERO places its fixtures at reset, outside the state, so the seed
+is part of the episode — followed by LIBERO's settling steps (``SETTLE_STEPS`` no-op
+actions with the gripper open, as its evaluation does). An episode ends on success or
+after ``max_steps``. A crashing environment (a MuJoCo error, a dead process) fails that
+episode with the reason recorded; the worker is restarted and evaluation goes on.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from t2s.envs.experts.bench import episode_seed
+from t2s.envs.libero_env import OBS_SOURCES
+
+SETTLE_STEPS = 5
+SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
+#: What a worker sends back per step: the policy's inputs, nothing else.
+POLICY_OBS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+#: Eval episodes are seeded apart from demo placements (bench/generate use the plain triple).
+EVAL_SEED_OFFSET = 1_000_003
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    suite: str
+    task_id: int
+    image_size: int = 128
+    render_profile: str = "fast"
+
+
+@dataclass
+class EpisodeResult:
+    episode: int  # evaluation init state index
+    seed: int
+    success: bool
+    steps: int
+    failure: str = ""  # "" on success, "timeout", or what crashed
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class ActionSource(Protocol):
+    """What evaluation needs of a policy: start an episode, then act on batches of steps."""
+
+    def start(self, slot: int) -> None: ...
+
+    def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray: ...
+
+
+def eval_seed(seed: int, task_id: int, episode: int) -> int:
+    return episode_seed(seed + EVAL_SEED_OFFSET, task_id, episode)
+
+
+# -- worker side --------------------------------------------------------------------------
+def _worker(spec: EnvSpec, conn: Connection) -> None:
+    from t2s.envs.libero_env import make_env
+
+    try:
+        env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
+                       render_profile=spec.render_profile)
+    except Exception:  # noqa: BLE001 - reported to the main process, which decides
+        conn.send(("error", traceback.format_exc(limit=3)))
+        return
+    conn.send(("ready", None))
+    while True:
+        kind, payload = conn.recv()
+        if kind == "close":
+            env.close()
+            return
+        try:
+            if kind == "reset":
+                state, seed = payload
+                env.reset_to(state, seed=seed)
+                for _ in range(SETTLE_STEPS):
+                    obs, *_ = env.step(SETTLE_ACTION)
+            else:
+                obs, *_ = env.step(payload)
+            conn.send(("obs", ({k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}, env.success())))
+        except Exception as err:  # noqa: BLE001 - MuJoCo instabilities surface as exceptions
+            conn.send(("error", f"{type(err).__name__}: {err}"))
+
+
+class _Worker:
+    """One env process; ``call`` returns its answer, or ``("error", reason)`` if it died."""
+
+    def __init__(self, spec: EnvSpec) -> None:
+        self.spec = spec
+        self._start()
+
+    def _start(self) -> None:
+        ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited GL or torch state
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_worker, args=(self.spec, child), daemon=True)
+        self.process.start()
+        child.close()
+        kind, payload = self._receive()
+        if kind != "ready":
+            raise RuntimeError(f"the evaluation env for {self.spec} did not start:\n{payload}")
+
+    def _receive(self) -> tuple[str, Any]:
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError):
+            return "error", f"worker process died (exit code {self.process.exitcode})"
+
+    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
+        try:
+            self.conn.send((kind, payload))
+        except (BrokenPipeError, OSError):
+            return "error", f"worker process died (exit code {self.process.exitcode})"
+        return self._receive()
+
+    def restart(self) -> None:
+        self.close()
+        self._start()
+
+    def close(self) -> None:
+        if self.process.is_alive():
+            try:
+                self.conn.send(("close", None))
+                self.process.join(timeout=10)
+            except (BrokenPipeError, OSError):
+                pass
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
+
+
+class EnvPool:
+    """W worker envs of one task, kept across evaluations of that task."""
+
+    def __init__(self, spec: EnvSpec, workers: int) -> None:
+        self.spec = spec
+        self.workers: list[_Worker] = []
+        try:
+            for _ in range(max(1, workers)):
+                self.workers.append(_Worker(spec))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for worker in self.workers:
+            worker.close()
+        self.workers = []
+
+    def __enter__(self) -> EnvPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def evaluate(
+        self,
+        policy: ActionSource,
+        init_states: np.ndarray,
+        episodes: Sequence[int],
+        max_steps: int,
+        seed: int,
+        on_episode: Callable[[EpisodeResult], None] | None = None,
+    ) -> list[EpisodeResult]:
+        """Run ``episodes`` (init state indices), one live episode per worker, until all end."""
+        queue = list(episodes)[::-1]
+        live: dict[int, dict[str, Any]] = {}  # worker slot -> episode, seed, steps, obs
+        results: list[EpisodeResult] = []
+
+        def finish(slot: int, success: bool, failure: str) -> None:
+            ep = live.pop(slot)
+            result = EpisodeResult(ep["episode"], ep["seed"], success, ep["steps"], failure)
+            results.append(result)
+            if on_episode:
+                on_episode(result)
+
+        def start(slot: int) -> None:
+            while queue:
+                episode = queue.pop()
+                s = eval_seed(seed, self.spec.task_id, episode)
+                live[slot] = {"episode": episode, "seed": s, "steps": 0}
+                kind, payload = self.workers[slot].call("reset", (init_states[episode], s))
+                if kind == "obs":
+                    live[slot]["obs"] = payload[0]
+                    policy.start(slot)
+                    return
+                finish(slot, False, f"reset failed: {payload}")
+                self.workers[slot].restart()
+
+        for slot in range(len(self.workers)):
+            start(slot)
+        while live:
+            slots = sorted(live)
+            actions = policy.act(slots, [live[s]["obs"] for s in slots])
+            for slot, action in zip(slots, actions):
+                kind, payload = self.workers[slot].call("step", action)
+                live[slot]["steps"] += 1
+                if kind == "error":
+                    finish(slot, False, payload)
+                    self.workers[slot].restart()
+                    start(slot)
+                    continue
+                obs, success = payload
+                live[slot]["obs"] = obs
+                if success or live[slot]["steps"] >= max_steps:
+                    finish(slot, success, "" if success else "timeout")
+                    start(slot)
+        return sorted(results, key=lambda r: r.episode)
+
+
+class PolicyActor:
+    """A trained policy as an ``ActionSource``: frozen encoders, one history per env slot."""
+
+    def __init__(self, policy, task: int, language: np.ndarray, vision, greedy: bool = False) -> None:
+        self.policy, self.task, self.language, self.vision, self.greedy = policy, task, language, vision, greedy
+        self.histories: dict[int, Any] = {}
+
+    def start(self, slot: int) -> None:
+        self.histories[slot] = self.policy.new_history(self.language)
+
+    def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
+        images = np.stack([o[k] for o in obs for k in ("agentview_rgb", "eye_in_hand_rgb")])
+        features = self.vision.encode(images).reshape(len(obs), 2, *self.vision.output_shape)
+        features = features.astype(np.float16).astype(np.float32)  # as the cache stores them
+        histories = [self.histories[s] for s in slots]
+        for history, o, f in zip(histories, obs, features):
+            proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
+            history.push(proprio, f[0], f[1])
+        with torch.no_grad():
+            return self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()

@@ -1,0 +1,91 @@
+"""Typed run configuration with named profiles: policy sizes, training and evaluation.
+
+``paper`` is LIBERO's protocol (DESIGN §6) with the T2S paper's policy; ``laptop`` is sized
+for a 2-core CPU; ``smoke`` runs in seconds for CI. Every run writes its fully resolved
+config, so a result can always be traced to the exact settings that made it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from t2s import T2SError
+from t2s.models.policy import PolicyConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Behaviour cloning of one task (LIBERO's lifelong defaults)."""
+
+    epochs: int = 50
+    batch_size: int = 32
+    lr: float = 1e-4
+    lr_min: float = 1e-5  # cosine schedule from lr down to lr_min over the task's steps
+    weight_decay: float = 1e-4
+    grad_clip: float = 100.0
+    threads: int = 1  # torch intra-op threads; one is fastest for these small models here
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Rollouts in the simulator from the suite's evaluation init states."""
+
+    episodes: int = 20
+    max_steps: int = 600
+    every: int = 5  # evaluate the current task every N epochs (and after epoch 1 and the last)
+    workers: int = 2  # env processes; the policy runs batched in the main process
+    greedy: bool = False  # GMM: sample (LIBERO) or take the likeliest mode's mean
+    keep_best: bool = True  # reload the best evaluated checkpoint at the end of a task
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    profile: str
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        try:
+            return cls(
+                profile=data["profile"], seed=data["seed"], policy=PolicyConfig(**data["policy"]),
+                train=TrainConfig(**data["train"]), eval=EvalConfig(**data["eval"]),
+            )
+        except (KeyError, TypeError) as err:
+            raise T2SError(f"the stored run config does not fit this version of t2s ({err})") from None
+
+    def with_overrides(self, **sections: dict[str, Any]) -> RunConfig:
+        """Override fields per section, e.g. ``train={"epochs": 3}``; unknown names are errors."""
+        changes = {}
+        for section, values in sections.items():
+            current = getattr(self, section)
+            known = {f.name for f in fields(current)}
+            unknown = set(values) - known
+            if unknown:
+                raise T2SError(f"unknown {section} setting(s) {sorted(unknown)}; known: {sorted(known)}")
+            changes[section] = replace(current, **values)
+        return replace(self, **changes)
+
+
+def profile(name: str, seed: int = 0) -> RunConfig:
+    """The named profile (``PROFILES``)."""
+    if name not in PROFILES:
+        raise T2SError(f"unknown profile {name!r}; choose one of: {', '.join(PROFILES)}")
+    policy, train, evaluation = PROFILES[name]
+    return RunConfig(profile=name, policy=PolicyConfig.profile(policy), train=TrainConfig(**train),
+                     eval=EvalConfig(**evaluation), seed=seed)
+
+
+#: name -> (policy profile, TrainConfig fields, EvalConfig fields)
+PROFILES: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
+    "paper": ("paper", {}, {"workers": 2}),
+    "laptop": ("laptop", {"epochs": 20, "lr": 1e-3, "lr_min": 1e-4, "batch_size": 64},
+               {"every": 10, "max_steps": 400}),
+    "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3}, {"episodes": 2, "max_steps": 20, "every": 1}),
+}

@@ -1,0 +1,132 @@
+"""Single-task behaviour cloning and its evaluation: ``t2s train`` and ``t2s eval``.
+
+A run directory holds everything one needs to trust and redo its numbers::
+
+    RUN/run.json     what was trained: task, data, feature cache key, full resolved config,
+                     seed, versions and commit, per-epoch losses and wall times
+    RUN/policy.pt    the trained policy (config and token selections inside)
+    RUN/eval.json    every evaluation episode (init state, seed, success, steps, failure)
+
+The policy is a T2S policy planned for one task (its pools hold that task's tokens only),
+so what it learns here is exactly what the first task of a lifelong run learns.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from t2s import T2SError
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import TaskFeatures, load_features
+from t2s.files import write_text
+from t2s.lifelong.config import RunConfig
+from t2s.lifelong.trainer import EpochStats, train_task
+from t2s.provenance import provenance
+
+RUN_FILE, POLICY_FILE, EVAL_FILE = "run.json", "policy.pt", "eval.json"
+
+
+def find_task_features(data: Path, suite: str, task_id: int, vision_form: str) -> TaskFeatures:
+    """The cached features of (suite, task) among the demo files under ``data``."""
+    found = [f for f in load_features(data, vision_form=vision_form) if (f.suite, f.task_id) == (suite, task_id)]
+    if not found:
+        raise T2SError(f"{data} holds no demos of {suite} task {task_id}; generate them with "
+                       f"`t2s demos generate --suite {suite} --tasks {task_id} --out {data}`")
+    return found[0]
+
+
+def train_single(
+    suite: str, task_id: int, data: Path, out: Path, config: RunConfig,
+    overwrite: bool = False, progress: Callable[[EpochStats], None] | None = None,
+) -> dict[str, Any]:
+    """Train a one-task T2S policy on ``data``'s features of (suite, task); returns run.json."""
+    from t2s.models.policy import T2SPolicy
+
+    out = Path(out)
+    if (out / POLICY_FILE).exists() and not overwrite:
+        raise T2SError(f"{out} already holds a trained policy; pick another --out or pass --overwrite")
+    features = find_task_features(data, suite, task_id, config.policy.visual)
+    torch.manual_seed(config.seed)
+    policy = T2SPolicy(config.policy, num_tasks=1)
+    policy.add_task(0, features.language)
+    dataset = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
+    start = time.perf_counter()
+    history = train_task(policy, 0, dataset, config.train, np.random.default_rng(config.seed), progress=progress)
+    run = {
+        "kind": "single-task",
+        "suite": suite,
+        "task_id": task_id,
+        "instruction": features.instruction,
+        "data": str(Path(data).resolve()),
+        "features": {"path": str(features.path), "key": features.meta["key"],
+                     "source_sha256": features.meta["source_sha256"]},
+        "render_profile": features.render_profile,
+        "image_size": features.meta["image_size"][0],
+        "demos": len(features.lengths),
+        "windows": len(dataset),
+        "config": config.to_dict(),
+        "seed": config.seed,
+        "train": [vars(h) for h in history],
+        "train_seconds": time.perf_counter() - start,
+        **provenance(),
+    }
+    policy.save(out / POLICY_FILE)
+    write_text(out / RUN_FILE, json.dumps(run, indent=2) + "\n")
+    return run
+
+
+def read_run(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / RUN_FILE
+    if not path.is_file():
+        raise T2SError(f"{run_dir} is not a training run (no {RUN_FILE}); train one with `t2s train`")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise T2SError(f"{path} is damaged ({err}); train the run again") from None
+
+
+def evaluate_single(
+    run_dir: Path, episodes: int | None = None, workers: int | None = None, seed: int | None = None,
+    overwrite: bool = False, on_episode: Callable | None = None,
+) -> dict[str, Any]:
+    """Roll the run's policy from the suite's evaluation init states 0..episodes-1."""
+    from t2s.envs.rollout import EnvPool, EnvSpec, PolicyActor
+    from t2s.envs.suites import evaluation_init_states
+    from t2s.models.encoders import VisionEncoder
+    from t2s.models.policy import T2SPolicy
+
+    run_dir = Path(run_dir)
+    run = read_run(run_dir)
+    if (run_dir / EVAL_FILE).exists() and not overwrite:
+        raise T2SError(f"{run_dir / EVAL_FILE} exists; pass --overwrite to replace it")
+    config = RunConfig.from_dict(run["config"])
+    episodes = episodes or config.eval.episodes
+    seed = config.seed if seed is None else seed
+    init_states = evaluation_init_states(run["suite"], run["task_id"])
+    if not 1 <= episodes <= len(init_states):
+        raise T2SError(f"--episodes must lie in 1..{len(init_states)} (the suite's evaluation init states)")
+    policy = T2SPolicy.load(run_dir / POLICY_FILE)
+    language = np.load(Path(run["features"]["path"]) / "language.npy")
+    vision = VisionEncoder(form=config.policy.visual, image_size=run["image_size"])
+    torch.manual_seed(seed)
+    actor = PolicyActor(policy, 0, language, vision, greedy=config.eval.greedy)
+    spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"])
+    start = time.perf_counter()
+    with EnvPool(spec, workers or config.eval.workers) as pool:
+        results = pool.evaluate(actor, init_states, range(episodes), config.eval.max_steps, seed, on_episode)
+    successes = sum(r.success for r in results)
+    report = {
+        "suite": run["suite"], "task_id": run["task_id"], "episodes": episodes, "successes": successes,
+        "success_rate": successes / episodes, "seed": seed, "max_steps": config.eval.max_steps,
+        "render_profile": run["render_profile"], "eval_seconds": time.perf_counter() - start,
+        "results": [r.to_dict() for r in results], **provenance(),
+    }
+    write_text(run_dir / EVAL_FILE, json.dumps(report, indent=2) + "\n")
+    return report

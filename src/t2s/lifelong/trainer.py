@@ -1,0 +1,84 @@
+"""Behaviour cloning of one task on cached features: LIBERO's optimiser and schedule.
+
+Per task a fresh AdamW over exactly what the policy says the task may change
+(``trainable_parameters``), a cosine schedule to ``lr_min`` over the task's steps, gradient
+clipping, dropout on. ``extra_loss`` lets an algorithm add its term (EWC's penalty, a
+replay batch's loss) without another copy of this loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from t2s.data.dataset import WindowDataset
+from t2s.lifelong.config import TrainConfig
+from t2s.models.encoders._common import torch_threads
+
+
+@dataclass
+class EpochStats:
+    epoch: int  # 1-based
+    loss: float
+    seconds: float
+    samples: int
+
+
+def make_optimizer(params: list[nn.Parameter], config: TrainConfig, total_steps: int):
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    floor = config.lr_min / config.lr
+
+    def factor(step: int) -> float:  # cosine from 1 to lr_min/lr
+        progress = min(step / max(total_steps, 1), 1.0)
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def train_task(
+    policy: nn.Module,
+    task: int,
+    data: WindowDataset,
+    config: TrainConfig,
+    rng: np.random.Generator,
+    after_epoch: Callable[[EpochStats], None] | None = None,
+    extra_loss: Callable[[], Tensor] | None = None,
+    progress: Callable[[EpochStats], None] | None = None,
+) -> list[EpochStats]:
+    """Train ``policy`` on task ``task`` for ``config.epochs`` epochs; one stats row per epoch.
+
+    ``after_epoch`` runs after each epoch (evaluation, checkpoints); ``progress`` too, for
+    display. The batch order comes from ``rng`` alone, so a seed fixes the whole run.
+    """
+    params = [p for p in policy.trainable_parameters() if p.requires_grad]
+    per_epoch = math.ceil(len(data) / config.batch_size)
+    optimizer, schedule = make_optimizer(params, config, per_epoch * config.epochs)
+    history = []
+    with torch_threads(config.threads):
+        for epoch in range(1, config.epochs + 1):
+            policy.train()
+            start, total, count = time.perf_counter(), 0.0, 0
+            for batch in data.batches(config.batch_size, rng):
+                loss = policy.loss(batch, task)
+                if extra_loss is not None:
+                    loss = loss + extra_loss()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                optimizer.step()
+                schedule.step()
+                total += float(loss.detach()) * len(batch["task"])
+                count += len(batch["task"])
+            stats = EpochStats(epoch, total / count, time.perf_counter() - start, count)
+            history.append(stats)
+            if progress:
+                progress(stats)
+            if after_epoch:
+                after_epoch(stats)
+    return history

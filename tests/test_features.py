@@ -1,0 +1,107 @@
+"""The feature cache: what it stores, that it is keyed by content, resumable and never stale."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import SMALL_DEMOS, SMALL_SIZE, SMALL_SUITE, SMALL_TASK
+
+from t2s import T2SError
+from t2s.data import DemoFile
+from t2s.data.features import PARTIAL_SUFFIX, build_features, load_features, open_features
+from t2s.envs.suites import get_task
+from t2s.models.encoders import LanguageEncoder, VisionEncoder
+
+
+@pytest.fixture(scope="module")
+def built(small_demos: Path, tmp_path_factory) -> tuple[Path, Path]:
+    cache = tmp_path_factory.mktemp("cache")
+    [(path, now)] = build_features(small_demos, cache)
+    assert now
+    return small_demos, cache
+
+
+def test_cache_holds_every_frame_encoded_and_the_benchmark_instruction(built):
+    data, cache = built
+    [features] = load_features(data, cache)
+    [file] = data.glob("*_demo.hdf5")
+    with DemoFile(file) as f:
+        demos = list(f)
+    vision = VisionEncoder(form="pooled", image_size=SMALL_SIZE)
+    steps = sum(d.num_samples for d in demos)
+    assert features.lengths == [d.num_samples for d in demos] and len(features.lengths) == SMALL_DEMOS
+    assert features.agentview.shape == (steps, 1280) and features.agentview.dtype == np.float16
+    for cam, key in (("agentview", "agentview_rgb"), ("eye_in_hand", "eye_in_hand_rgb")):
+        expected = np.concatenate([vision.encode(d.obs[key]) for d in demos])
+        np.testing.assert_allclose(getattr(features, cam), expected, rtol=2e-3, atol=2e-3)
+    proprio = np.concatenate([np.concatenate([d.obs["joint_states"], d.obs["gripper_states"]], 1) for d in demos])
+    np.testing.assert_allclose(features.proprio, proprio, rtol=1e-6)
+    np.testing.assert_allclose(features.actions, np.concatenate([d.actions for d in demos]), rtol=1e-6)
+    task = get_task(SMALL_SUITE, SMALL_TASK)
+    assert features.instruction == task.language  # the benchmark's wording (LIBERO conditions on it)
+    np.testing.assert_allclose(features.language, LanguageEncoder().encode([task.language])[0], atol=1e-6)
+    assert (features.suite, features.task_id, features.render_profile) == (SMALL_SUITE, SMALL_TASK, "fast")
+
+
+def test_complete_cache_is_kept_and_a_changed_file_is_never_read_stale(built, tmp_path: Path):
+    data, cache = built
+    [(_, now)] = build_features(data, cache)
+    assert not now, "a complete cache was rebuilt"
+    changed = tmp_path / "demos"
+    shutil.copytree(data, changed, ignore=shutil.ignore_patterns("features"))
+    [file] = changed.glob("*_demo.hdf5")
+    with h5py.File(file, "r+") as f:
+        f["data/demo_0/actions"][0] += 0.5  # the same name and size, other contents
+    with pytest.raises(T2SError, match="t2s features build --data"):
+        load_features(changed, cache)
+
+
+def test_interrupted_build_resumes_at_the_first_unfinished_demo(small_demos: Path, tmp_path: Path):
+    cache = tmp_path / "cache"
+
+    def stop_after_first(name: str, demos: int):
+        def tick(n: int = 1) -> None:
+            raise KeyboardInterrupt  # as a Ctrl-C right after demo 0 was flushed
+        return tick
+
+    with pytest.raises(KeyboardInterrupt):
+        build_features(small_demos, cache, progress=stop_after_first)
+    [partial] = cache.glob(f"*{PARTIAL_SUFFIX}")
+    with pytest.raises(T2SError, match="no feature cache"):
+        load_features(small_demos, cache)  # a partial cache is never read
+    marked = np.lib.format.open_memmap(partial / "agentview.npy", mode="r+")
+    marked[0] = 7.0  # a value the encoder never gives: survives only if demo 0 is not redone
+    marked.flush()
+    del marked
+    [(path, now)] = build_features(small_demos, cache)
+    features = open_features(path)
+    assert now and not partial.exists()
+    assert np.all(features.agentview[0] == 7.0), "demo 0 was encoded again"
+    second = features.episode_starts[1]
+    assert np.all(np.isfinite(features.agentview[second:])) and np.abs(features.agentview[second:].astype(np.float32)).sum() > 0
+
+
+def test_damaged_cache_is_a_clear_error(built, tmp_path: Path):
+    _, cache = built
+    [path] = [p for p in cache.iterdir() if p.is_dir()]
+    copy = tmp_path / path.name
+    shutil.copytree(path, copy)
+    with open(copy / "eye_in_hand.npy", "r+b") as f:
+        f.truncate(1000)
+    with pytest.raises(T2SError, match="damaged.*t2s features build"):
+        open_features(copy)
+
+
+def test_cli_build_prints_sizes_and_info_names_missing_files(cli, small_demos: Path, tmp_path: Path):
+    cache = tmp_path / "cache"
+    missing = cli("features", "info", "--data", str(small_demos), "--cache", str(cache))
+    assert missing.returncode == 2 and "t2s features build" in missing.stderr and "Traceback" not in missing.stderr
+    done = cli("features", "build", "--data", str(small_demos), "--cache", str(cache))
+    assert done.returncode == 0, done.stderr
+    assert "put_the_bowl_on_the_plate" in done.stdout and "1 built" in done.stdout
+    again = cli("features", "info", "--data", str(small_demos), "--cache", str(cache))
+    assert again.returncode == 0 and "1280" in again.stdout

@@ -1,0 +1,84 @@
+"""Parallel evaluation: real env workers, deterministic episodes, crashes recorded and survived."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
+
+from t2s.envs.libero_env import make_env
+from t2s.envs.rollout import SETTLE_ACTION, SETTLE_STEPS, EnvPool, EnvSpec, eval_seed
+from t2s.envs.suites import evaluation_init_states
+
+SPEC = EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE)
+
+
+class Recorder:
+    """Fixed small actions; records what each episode saw (its first observation, step count)."""
+
+    def __init__(self, on_step=None) -> None:
+        self.first: dict[int, dict[str, np.ndarray]] = {}  # episode number (in start order) -> obs
+        self.pending: set[int] = set()
+        self.calls = 0
+        self.on_step = on_step
+
+    def start(self, slot: int) -> None:
+        self.pending.add(slot)
+
+    def act(self, slots, obs):
+        self.calls += 1
+        if self.on_step:
+            self.on_step(self.calls)
+        for slot, o in zip(slots, obs):
+            if slot in self.pending:
+                self.first[len(self.first)] = o
+                self.pending.discard(slot)
+        return np.tile([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0], (len(slots), 1))
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with EnvPool(SPEC, workers=2) as p:
+        yield p
+
+
+def test_episodes_start_from_their_init_state_and_seed_like_a_direct_env(pool):
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    recorder = Recorder()
+    results = pool.evaluate(recorder, states, [0, 1, 2], max_steps=4, seed=7)
+    assert [r.episode for r in results] == [0, 1, 2]
+    assert all(r.steps == 4 and not r.success and r.failure == "timeout" for r in results)
+    assert [r.seed for r in results] == [eval_seed(7, SMALL_TASK, e) for e in range(3)]
+    with make_env(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE) as env:
+        env.reset_to(states[0], seed=eval_seed(7, SMALL_TASK, 0))
+        for _ in range(SETTLE_STEPS):
+            obs, *_ = env.step(SETTLE_ACTION)
+    np.testing.assert_array_equal(recorder.first[0]["agentview_rgb"], obs["agentview_image"])
+    np.testing.assert_array_equal(recorder.first[0]["joint_states"], obs["robot0_joint_pos"])
+
+
+def test_same_seed_same_episodes(pool):
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    runs = [Recorder(), Recorder()]
+    for recorder in runs:
+        pool.evaluate(recorder, states, [3, 4], max_steps=3, seed=1)
+    for k in runs[0].first:
+        np.testing.assert_array_equal(runs[0].first[k]["eye_in_hand_rgb"], runs[1].first[k]["eye_in_hand_rgb"])
+
+
+def test_a_dead_worker_fails_its_episode_and_evaluation_goes_on(pool):
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+
+    def kill_first_worker(call: int) -> None:
+        if call == 2:
+            os.kill(pool.workers[0].process.pid, signal.SIGKILL)
+
+    results = pool.evaluate(Recorder(on_step=kill_first_worker), states, [0, 1, 2], max_steps=4, seed=0)
+    assert [r.episode for r in results] == [0, 1, 2]
+    dead = [r for r in results if "died" in r.failure]
+    assert len(dead) == 1 and dead[0].episode == 0 and not dead[0].success
+    assert all(r.failure == "timeout" and r.steps == 4 for r in results if r is not dead[0])
+    assert pool.workers[0].process.is_alive(), "the dead worker was not restarted"

@@ -1,0 +1,125 @@
+"""Training windows, batched acting, the trainer, and `t2s train` / `t2s eval` end to end."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import SMALL_SUITE, SMALL_TASK
+
+from t2s import T2SError
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import build_features, open_features
+from t2s.lifelong.config import profile
+from t2s.lifelong.trainer import train_task
+from t2s.models import PolicyConfig, T2SPolicy
+
+HISTORY, CHUNK = 4, 3
+
+
+@pytest.fixture(scope="module")
+def features(small_demos: Path, tmp_path_factory):
+    [(path, _)] = build_features(small_demos, tmp_path_factory.mktemp("cache"))
+    return open_features(path)
+
+
+def test_windows_align_steps_with_their_chunk_targets_and_mask_past_the_end(features):
+    data = WindowDataset({3: features}, HISTORY, CHUNK)
+    assert len(data) == sum(features.lengths)
+    ends = features.episode_starts + np.asarray(features.lengths) - 1
+    rows = np.random.default_rng(0).choice(len(data), 40, replace=False).tolist() + [int(ends[0]), int(ends[1])]
+    batch = data.gather(rows)
+    assert batch["proprio"].shape == (len(rows), HISTORY, 9) and batch["actions"].shape == (len(rows), HISTORY, CHUNK, 7)
+    assert torch.all(batch["task"] == 3)
+    for b, row in enumerate(rows):
+        start, end = data.index[row, 1], data.index[row, 2]
+        for t in range(HISTORY):
+            for c in range(CHUNK):
+                real = start + t + c <= end
+                assert bool(batch["mask"][b, t, c]) == real
+                if real:
+                    np.testing.assert_array_equal(batch["actions"][b, t, c].numpy(), features.actions[start + t + c])
+            if start + t <= end:
+                np.testing.assert_array_equal(batch["proprio"][b, t].numpy(), features.proprio[start + t])
+                np.testing.assert_array_equal(batch["agentview"][b, t].numpy(), features.agentview[start + t])
+    last = batch["mask"][-1]
+    assert last[0, 0] and last.sum() == 1, "a window at a demo's last step has exactly one real target"
+
+
+def test_mixed_task_batches_keep_the_order_asked_for(features):
+    data = WindowDataset({0: features, 5: features}, HISTORY, CHUNK)
+    rows = [len(data) - 1, 0, len(data) // 2 + 1, 1]
+    batch = data.gather(rows)
+    assert batch["task"].tolist() == [int(data.index[r, 0]) for r in rows]
+    np.testing.assert_array_equal(batch["proprio"][1].numpy(), data.gather([0])["proprio"][0].numpy())
+
+
+def _policy(head: str = "mse") -> T2SPolicy:
+    policy = T2SPolicy(PolicyConfig.profile("test", visual_dim=1280, history=HISTORY, chunk=CHUNK, head=head), 1)
+    policy.add_task(0, torch.nn.functional.normalize(torch.randn(384), dim=0))
+    return policy
+
+
+def test_batched_acting_equals_acting_on_each_rollout_alone():
+    policy = _policy()
+    g = torch.Generator().manual_seed(0)
+    histories = []
+    for length in (1, 3, HISTORY + 2):  # ragged windows, one past the history length
+        h = policy.new_history(torch.nn.functional.normalize(torch.randn(384, generator=g), dim=0))
+        for _ in range(length):
+            h.push(torch.randn(9, generator=g), torch.randn(1280, generator=g), torch.randn(1280, generator=g))
+        histories.append(h)
+    alone = [policy.act(copy.deepcopy(h), 0) for h in histories]
+    together = policy.act_batch(histories, 0)
+    torch.testing.assert_close(together, torch.stack(alone), rtol=1e-5, atol=1e-6)
+
+
+def test_training_lowers_the_loss_and_the_same_seed_gives_the_same_policy(features):
+    data = WindowDataset({0: features}, HISTORY, CHUNK)
+    config = profile("smoke").train
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        policy = _policy("gmm")
+        stats = train_task(policy, 0, data, config, np.random.default_rng(0))
+        runs.append((policy, stats))
+    (first, stats), (second, _) = runs
+    assert stats[-1].loss < stats[0].loss and stats[0].samples == len(data)
+    for a, b in zip(first.state_dict().values(), second.state_dict().values()):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b)
+
+
+def test_unknown_override_is_refused():
+    with pytest.raises(T2SError, match="unknown train setting"):
+        profile("smoke").with_overrides(train={"epoch": 3})
+
+
+@pytest.mark.slow
+def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos: Path, tmp_path: Path):
+    run = tmp_path / "run"
+    missing = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
+                  "--out", str(run), "--profile", "smoke")
+    assert missing.returncode == 2 and "t2s features build" in missing.stderr
+    assert cli("features", "build", "--data", str(small_demos)).returncode == 0
+    trained = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
+                  "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
+    assert trained.returncode == 0, trained.stderr
+    stored = json.loads((run / "run.json").read_text())
+    assert stored["config"]["train"]["epochs"] == 1 and stored["config"]["profile"] == "smoke"
+    assert stored["versions"]["torch"] == torch.__version__ and "git_commit" in stored
+    again = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
+                "--out", str(run), "--profile", "smoke")
+    assert again.returncode == 2 and "--overwrite" in again.stderr
+    wrong = cli("eval", str(run), "--render-profile", "upstream")
+    assert wrong.returncode == 2 and "render profile" in wrong.stderr
+    evaluated = cli("eval", str(run), "--episodes", "2", "--workers", "2")
+    assert evaluated.returncode == 0, evaluated.stderr
+    report = json.loads((run / "eval.json").read_text())
+    assert [r["episode"] for r in report["results"]] == [0, 1] and report["episodes"] == 2
+    assert all(r["steps"] <= report["max_steps"] for r in report["results"])
+    assert len({r["seed"] for r in report["results"]}) == 2
