@@ -1,0 +1,136 @@
+"""``RUN/results.json``: every evaluation of a lifelong run, and the matrices read off it.
+
+One file per run, rewritten atomically after each evaluation, holds the run's identity
+(suite, algorithm, task order, instructions), its full resolved config, seed, versions and
+commit, per-task training statistics, and every evaluation ever made:
+
+    {"after_task": i, "epoch": e, "task": j, "episodes": n, "successes": s, "episode_results": [...]}
+
+``after_task`` and ``task`` are positions in the run's task order (0-based); ``epoch`` is
+the epoch an in-training evaluation of the current task followed, or ``null`` for the
+evaluations made after task i was finished (the rows of the success matrix).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from t2s import T2SError
+from t2s.files import write_text
+from t2s.lifelong.metrics import DIAGS, Metrics, compute, libero_curve_score
+
+RESULTS_FILE = "results.json"
+FORMAT = "t2s-run/1"
+
+
+@dataclass
+class Evaluation:
+    after_task: int
+    epoch: int | None
+    task: int
+    episodes: int
+    successes: int
+    episode_results: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.episodes
+
+
+@dataclass
+class RunResults:
+    suite: str
+    algo: str
+    task_ids: list[int]
+    instructions: list[str]
+    config: dict[str, Any]
+    seed: int
+    provenance: dict[str, Any]
+    finished_tasks: int = 0
+    train: list[list[dict[str, Any]]] = field(default_factory=list)  # per task: epoch stats
+    evaluations: list[Evaluation] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)  # per-algorithm reports (token usage)
+
+    # -- reading the matrix ------------------------------------------------------------
+    def matrix(self) -> list[list[float | None]]:
+        """r[i][j] after finishing task i (rows of finished tasks only)."""
+        m = self.finished_tasks
+        r: list[list[float | None]] = [[None] * m for _ in range(m)]
+        for e in self.evaluations:
+            if e.epoch is None and e.after_task < m and e.task <= e.after_task:
+                r[e.after_task][e.task] = e.rate
+        return r
+
+    def curve(self, task: int) -> list[Evaluation]:
+        """In-training evaluations of ``task`` while it was learnt, by epoch."""
+        return sorted((e for e in self.evaluations if e.epoch is not None and e.after_task == task == e.task),
+                      key=lambda e: e.epoch)
+
+    def diagonal(self, diag: str) -> list[float] | None:
+        """r[m][m] as ``diag`` reads it (None: the matrix's own)."""
+        if diag not in DIAGS:
+            raise T2SError(f"unknown --diag {diag!r}; choose one of {', '.join(DIAGS)}")
+        if diag == "final":
+            return None
+        values = []
+        for m in range(self.finished_tasks):
+            curve = self.curve(m)
+            if diag == "epoch1":
+                first = [e for e in curve if e.epoch == 1]
+                if not first:
+                    raise T2SError(f"task {m} has no evaluation after epoch 1; use --diag final")
+                values.append(first[0].rate)
+            else:
+                values.append(libero_curve_score([e.rate for e in curve]))
+        return values
+
+    def metrics(self, diag: str = "final") -> Metrics:
+        if self.finished_tasks == 0:
+            raise T2SError("the run has not finished its first task yet: no success matrix to measure")
+        return compute(self.matrix(), self.diagonal(diag), diag)
+
+    # -- files -------------------------------------------------------------------------
+    def save(self, run_dir: Path) -> None:
+        data = {"format": FORMAT, **asdict(self)}
+        write_text(Path(run_dir) / RESULTS_FILE, json.dumps(data, indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> RunResults:
+        path = Path(path)
+        path = path / RESULTS_FILE if path.is_dir() else path
+        data = _read_json(path)
+        if data.get("format") != FORMAT:
+            raise T2SError(f"{path} is not a t2s run's results file (format {FORMAT})")
+        data.pop("format")
+        try:
+            data["evaluations"] = [Evaluation(**e) for e in data["evaluations"]]
+            return cls(**data)
+        except TypeError as err:
+            raise T2SError(f"{path} was written by another version of t2s ({err})") from None
+
+
+def metrics_of(path: Path, diag: str = "final") -> Metrics:
+    """Metrics of a run directory, its results.json, or a plain ``{"success_matrix": ...}`` file."""
+    path = Path(path)
+    file = path / RESULTS_FILE if path.is_dir() else path
+    data = _read_json(file)
+    if "success_matrix" in data:
+        if diag != "final":
+            raise T2SError(f"{file} holds only a success matrix: --diag {diag} needs a run's results.json")
+        return compute(data["success_matrix"], diag_name="final")
+    return RunResults.load(file).metrics(diag)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise T2SError(f"{path}: no such file; give a run directory or a results JSON file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise T2SError(f"{path} is not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise T2SError(f"{path} does not hold a JSON object")
+    return data
