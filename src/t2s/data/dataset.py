@@ -26,22 +26,28 @@ class WindowDataset:
     """Every window of every demo of some cached tasks; ``batches`` yields shuffled batches.
 
     ``tasks`` maps the policy's task index to that task's features (several for multitask
-    training or replay); each sample carries its task index in ``task``.
+    training or replay); each sample carries its task index in ``task``. ``index`` limits
+    the windows to some rows of the full index (a replay memory).
     """
 
-    def __init__(self, tasks: dict[int, TaskFeatures], history: int, chunk: int) -> None:
+    def __init__(self, tasks: dict[int, TaskFeatures], history: int, chunk: int,
+                 index: np.ndarray | None = None) -> None:
         if not tasks:
             raise T2SError("a training dataset needs at least one task's features")
         self.tasks = tasks
         self.history, self.chunk = history, chunk
-        rows = []  # (task index, global step index, last step index of its demo)
-        for task, features in tasks.items():
+        self.index = self._all_windows() if index is None else np.asarray(index, dtype=np.int64)
+
+    def _all_windows(self) -> np.ndarray:
+        """Rows (task index, step index, last step index of its demo), one per window start."""
+        rows = []
+        for task, features in self.tasks.items():
             starts = features.episode_starts
             ends = starts + np.asarray(features.lengths) - 1
             for start, end in zip(starts, ends):
                 steps = np.arange(start, end + 1)
                 rows.append(np.stack([np.full_like(steps, task), steps, np.full_like(steps, end)], axis=1))
-        self.index = np.concatenate(rows)
+        return np.concatenate(rows)
 
     def __len__(self) -> int:
         return len(self.index)

@@ -23,7 +23,6 @@ from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
 import numpy as np
-import torch
 
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
@@ -241,5 +240,4 @@ class PolicyActor:
         for history, o, f in zip(histories, obs, features):
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
-        with torch.no_grad():
-            return self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
+        return self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()

@@ -34,6 +34,7 @@ class Evaluation:
     episodes: int
     successes: int
     episode_results: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
 
     @property
     def rate(self) -> float:
@@ -49,6 +50,8 @@ class RunResults:
     config: dict[str, Any]
     seed: int
     provenance: dict[str, Any]
+    data: str = ""
+    algo_options: dict[str, Any] = field(default_factory=dict)
     finished_tasks: int = 0
     train: list[list[dict[str, Any]]] = field(default_factory=list)  # per task: epoch stats
     evaluations: list[Evaluation] = field(default_factory=list)
@@ -87,7 +90,24 @@ class RunResults:
                 values.append(libero_curve_score([e.rate for e in curve]))
         return values
 
+    @property
+    def joint(self) -> bool:
+        """Trained on all tasks at once (multitask): one row, no transfer metrics."""
+        from t2s.lifelong.algorithms import ALGORITHMS
+
+        return getattr(ALGORITHMS.get(self.algo), "joint", False)
+
+    def final_success(self) -> float:
+        """Mean success over all tasks after the whole run (the last row)."""
+        last = [e.rate for e in self.evaluations if e.epoch is None and e.after_task == len(self.task_ids) - 1]
+        if len(last) != len(self.task_ids):
+            raise T2SError("the run has not finished: no final row of evaluations yet")
+        return sum(last) / len(last)
+
     def metrics(self, diag: str = "final") -> Metrics:
+        if self.joint:
+            raise T2SError(f"a {self.algo} run learns all tasks at once: it has no FWT/NBT/AUC; "
+                           f"its mean success is {100 * self.final_success():.1f}%")
         if self.finished_tasks == 0:
             raise T2SError("the run has not finished its first task yet: no success matrix to measure")
         return compute(self.matrix(), self.diagonal(diag), diag)

@@ -55,6 +55,7 @@ def train_single(
     features = find_task_features(data, suite, task_id, config.policy.visual)
     torch.manual_seed(config.seed)
     policy = T2SPolicy(config.policy, num_tasks=1)
+    policy.fit_proprio_normalisation(features.proprio)
     policy.add_task(0, features.language)
     dataset = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
     start = time.perf_counter()

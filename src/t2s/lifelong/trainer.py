@@ -49,12 +49,13 @@ def train_task(
     rng: np.random.Generator,
     after_epoch: Callable[[EpochStats], None] | None = None,
     extra_loss: Callable[[], Tensor] | None = None,
+    after_step: Callable[[], None] | None = None,
     progress: Callable[[EpochStats], None] | None = None,
 ) -> list[EpochStats]:
     """Train ``policy`` on task ``task`` for ``config.epochs`` epochs; one stats row per epoch.
 
     ``after_epoch`` runs after each epoch (evaluation, checkpoints); ``progress`` too, for
-    display. The batch order comes from ``rng`` alone, so a seed fixes the whole run.
+    display. ``after_step`` runs after each optimiser step (PackNet restores frozen weights). The batch order comes from ``rng`` alone, so a seed fixes the whole run.
     """
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     per_epoch = math.ceil(len(data) / config.batch_size)
@@ -73,6 +74,8 @@ def train_task(
                 torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
                 optimizer.step()
                 schedule.step()
+                if after_step is not None:
+                    after_step()
                 total += float(loss.detach()) * len(batch["task"])
                 count += len(batch["task"])
             stats = EpochStats(epoch, total / count, time.perf_counter() - start, count)

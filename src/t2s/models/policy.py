@@ -67,6 +67,9 @@ class PolicyConfig:
     with temporal ensembling much better for frozen features). ``ensemble_decay``: ACT's m,
     weights exp(−m·i) with i = 0 the oldest prediction; 0 is the plain average of §9.
     ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
+    ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax: a
+    fully tokenized policy with softmax pools did not learn at all (its pools start near
+    uniform attention, so every map is near constant; benchmarks/results/normalisation.md).
     ``seed`` fixes the initial values (and the pools' fixed language projections).
     """
 
@@ -91,7 +94,7 @@ class PolicyConfig:
     chunk: int = 1
     ensemble_decay: float = 0.0
     mu: float = 0.5
-    normalisation: Normalisation = "softmax"
+    normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
     seed: int = 0
 
@@ -125,9 +128,10 @@ class PolicyConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "libero": {},  # the defaults: LIBERO's sizes and GMM head, one action per step
     "paper": {"head": "mse"},  # the T2S paper: LIBERO's policy trained with mean squared error
-    # CPU-sized; 8-step chunks with ensembling as DESIGN §9's best frozen-feature recipe.
+    # CPU-sized; 8-step chunks with ensembling and MSE as DESIGN §9's best frozen-feature
+    # recipe (the GMM collapsed onto the expert's constant rotation dimensions here).
     "laptop": dict(n_layers=2, n_heads=4, head_dim=32, attn_tokens=32, ffn_tokens=128,
-                   head_tokens=128, chunk=8),
+                   head_tokens=128, chunk=8, head="mse"),
     "test": dict(d_model=16, n_layers=2, n_heads=2, head_dim=8, dropout=0.0, input_tokens=4, attn_tokens=4,
                  ffn_tokens=8, head_tokens=8, history=4, modes=3),
 }
@@ -161,6 +165,10 @@ class Policy(nn.Module):
         c = self.config = config
         self.num_tasks = num_tasks
         self.head = make_head(config)
+        # Proprioception varies little within a task (gripper fingers ~0.02): standardise it
+        # with statistics of the first task's demos, fixed for the rest of the run.
+        self.register_buffer("proprio_mean", torch.zeros(c.proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(c.proprio_dim))
         with torch.random.fork_rng(devices=[]):  # the same config gives the same initial values
             torch.manual_seed(c.seed)
             self.language = make(c.language_dim, c.d_model, c.input_tokens, False)
@@ -188,7 +196,8 @@ class Policy(nn.Module):
         ref = self._reference()
         b, t = batch["proprio"].shape[:2]
         language = self.language(batch["language"].to(ref), task)[:, None, None].expand(b, t, 1, -1)
-        proprio = self.proprio(batch["proprio"].to(ref), task).unsqueeze(2)
+        proprio = (batch["proprio"].to(ref) - self.proprio_mean) / self.proprio_std
+        proprio = self.proprio(proprio, task).unsqueeze(2)
         views = [self._view(layer, batch[key].to(ref), task)
                  for key, layer in (("agentview", self.agentview), ("eye_in_hand", self.eye_in_hand))]
         x = torch.cat([language, proprio, *views], dim=2)
@@ -203,6 +212,14 @@ class Policy(nn.Module):
         cells = sinusoid(self.config.map_tokens, self.config.d_model, device=features.device).flip(-1)
         x = layer(features, task)
         return x + cells.to(x)
+
+    def fit_proprio_normalisation(self, proprio: np.ndarray | Tensor) -> None:
+        """Set the proprioception statistics from ``(steps, 9)`` training data (once per run:
+        changing them later would change what every earlier task's policy computes)."""
+        proprio = torch.as_tensor(np.asarray(proprio), dtype=torch.float32)
+        with torch.no_grad():
+            self.proprio_mean.copy_(proprio.mean(0))
+            self.proprio_std.copy_(proprio.std(0).clamp_min(1e-3))
 
     def loss(self, batch: Mapping[str, Tensor], task: int) -> Tensor:
         """Scalar behaviour-cloning loss over every step (and chunk target) the mask keeps."""

@@ -1,0 +1,132 @@
+"""`t2s run`: a lifelong run of one algorithm over a suite's tasks, resumable."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from t2s import T2SError
+from t2s.cli.train import parse_overrides
+
+console = Console()
+
+
+def task_order(suite: str, tasks: str | None, order: str, order_seed: int) -> list[int]:
+    """The task ids in the order they are learnt."""
+    import numpy as np
+
+    from t2s.envs.suites import parse_task_ids
+
+    ids = parse_task_ids(suite, tasks)
+    if order == "shuffle":
+        return [ids[i] for i in np.random.default_rng(order_seed).permutation(len(ids))]
+    if order != "default":
+        raise T2SError(f"--order must be default or shuffle, got {order!r}")
+    return ids
+
+
+def run(
+    suite: str = typer.Option(None, "--suite", "-s", help="libero_object, libero_goal, libero_spatial."),
+    algo: str = typer.Option("t2s", "--algo", "-a", help="t2s, sequential, er, ewc, packnet, multitask (or package.module:Class)."),
+    tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids, e.g. 0-4 (default: all)."),
+    order: str = typer.Option("default", "--order", help="default or shuffle."),
+    order_seed: int = typer.Option(0, "--order-seed", help="Seed of --order shuffle."),
+    profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
+    seed: int = typer.Option(0, "--seed", help="Seeds initial values, batches and evaluation episodes."),
+    data: Path = typer.Option(None, "--data", "-d", help="Demo directory with features (default: data/demos/<suite>)."),
+    out: Path = typer.Option(None, "--out", "-o", help="Run directory to create."),
+    resume: Path = typer.Option(None, "--resume", help="Continue this run directory from its last finished task."),
+    mu: float = typer.Option(None, "--mu", help="T2S: cap on the share of shared tokens."),
+    guidance: str = typer.Option(None, "--guidance", help="T2S: language or task-id token selection."),
+    naive_tokens: bool = typer.Option(False, "--naive-tokens", help="T2S: fresh tokens per task, none shared."),
+    option: list[str] = typer.Option(None, "--algo-option", help="Algorithm option name=value (e.g. lam=1e4)."),
+    overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+) -> None:
+    """Learn the tasks one after another; evaluate, checkpoint and record everything."""
+    from t2s.lifelong.runner import RunRequest, resume_run, start_run
+
+    events = _events()
+    if resume is not None:
+        results = resume_run(resume, events)
+        out = resume
+    else:
+        if suite is None or out is None:
+            raise T2SError("give --suite and --out for a new run (or --resume RUN to continue one)")
+        req = RunRequest(suite=suite, algo=algo, task_ids=task_order(suite, tasks, order, order_seed),
+                         data=data or Path("data/demos") / suite, out=out,
+                         config=_config(profile, seed, overrides), algo_options=_options(algo, option, mu,
+                                                                                          guidance, naive_tokens))
+        results = start_run(req, events)
+    _summary(results, out)
+
+
+def _config(profile: str, seed: int, overrides: list[str] | None):
+    from t2s.lifelong.config import profile as get_profile
+
+    return get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
+
+
+def _options(algo: str, items: list[str] | None, mu, guidance, naive_tokens) -> dict:
+    import json
+
+    options = {}
+    for item in items or []:
+        name, sep, raw = item.partition("=")
+        if not sep:
+            raise T2SError(f"--algo-option {item!r}: write name=value")
+        try:
+            options[name] = json.loads(raw)
+        except json.JSONDecodeError:
+            options[name] = raw
+    t2s_flags = {"mu": mu, "guidance": guidance.replace("-", "_") if guidance else None,
+                 "naive_tokens": naive_tokens or None}
+    given = {k: v for k, v in t2s_flags.items() if v is not None}
+    if given and algo != "t2s":
+        raise T2SError(f"--mu, --guidance and --naive-tokens are T2S options; --algo is {algo}")
+    return {**options, **given}
+
+
+def _events():
+    from tqdm import tqdm
+
+    from t2s.lifelong.runner import Events
+
+    bar: dict[str, tqdm] = {}
+
+    def task_started(k: int, m: int, instruction: str) -> None:
+        if "epochs" in bar:
+            bar["epochs"].close()
+        tqdm.write(f"task {k + 1}/{m}: {instruction}")
+        bar["epochs"] = tqdm(desc=f"task {k + 1}/{m}", unit="epoch")
+
+    def epoch_done(k: int, stats) -> None:
+        bar["epochs"].set_postfix(loss=f"{stats.loss:.3f}")
+        bar["epochs"].update(1)
+
+    def evaluated(e) -> None:
+        when = f"epoch {e.epoch}" if e.epoch is not None else "after the task"
+        tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} in {e.seconds:.0f} s")
+
+    return Events(task_started, epoch_done, evaluated)
+
+
+def _summary(results, out: Path) -> None:
+    matrix = results.matrix()
+    table = Table(title=f"{results.algo} on {results.suite}: success % after each task (rows)")
+    table.add_column("after")
+    for j in range(len(matrix)):
+        table.add_column(f"task {j + 1}", justify="right")
+    for i, row in enumerate(matrix):
+        table.add_row(str(i + 1), *("" if v is None else f"{100 * v:.0f}" for v in row))
+    console.print(table)
+    if results.joint:
+        console.print(f"mean success {100 * results.final_success():.1f}% (multitask: no transfer metrics); "
+                      f"results in {out / 'results.json'}")
+    elif matrix:
+        m = results.metrics()
+        nbt = "–" if m.nbt is None else f"{100 * m.nbt:.1f}"
+        console.print(f"FWT {100 * m.fwt:.1f}  NBT {nbt}  AUC {100 * m.auc:.1f} (diag: final); "
+                      f"results in {out / 'results.json'}")

@@ -1,0 +1,248 @@
+"""The lifelong protocol (DESIGN §6): tasks in order, each trained, evaluated, checkpointed.
+
+For task k of M: the algorithm's set-up → ``epochs`` epochs on the task's cached features,
+evaluating the current task after epoch 1, every ``eval.every`` epochs and after the last
+→ reload the best evaluated epoch (``eval.keep_best``) → the algorithm's wrap-up → evaluate
+every task seen so far (row k of the success matrix) → checkpoint.
+
+``RUN/results.json`` is rewritten atomically after every evaluation; the checkpoint
+``RUN/checkpoints/task_<k>.pt`` is written before results.json counts task k finished, so
+``resume`` always restarts at a task boundary with exactly the state an uninterrupted run
+had there. Every random draw derives from (seed, task[, epoch, evaluated task]), never from
+how many draws came before, so a resumed run repeats the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from t2s import T2SError
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import TaskFeatures
+from t2s.files import atomic_path
+from t2s.lifelong.algorithms import Algorithm, algorithm_class
+from t2s.lifelong.config import RunConfig
+from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
+from t2s.lifelong.single_task import find_task_features
+from t2s.lifelong.trainer import EpochStats, train_task
+from t2s.provenance import provenance
+
+CHECKPOINTS = "checkpoints"
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    suite: str
+    algo: str
+    task_ids: list[int]
+    data: Path
+    out: Path
+    config: RunConfig
+    algo_options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Events:
+    """What the runner reports while it works (the CLI draws progress from these)."""
+
+    task_started: Callable[[int, int, str], None] = lambda k, m, instruction: None
+    epoch_done: Callable[[int, EpochStats], None] = lambda k, stats: None
+    evaluated: Callable[[Evaluation], None] = lambda e: None
+
+
+def eval_epochs(config: RunConfig) -> set[int]:
+    """After epoch 1, every ``every`` epochs and after the last."""
+    epochs = config.train.epochs
+    return {1, epochs, *range(config.eval.every, epochs + 1, config.eval.every)}
+
+
+def derived_seed(*parts: int) -> int:
+    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
+
+
+def checkpoint_path(out: Path, k: int) -> Path:
+    return Path(out) / CHECKPOINTS / f"task_{k}.pt"
+
+
+def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
+    """A new run in ``req.out``; refuses a directory that already holds one."""
+    if (Path(req.out) / RESULTS_FILE).exists():
+        raise T2SError(f"{req.out} already holds a run; continue it with `t2s run --resume {req.out}` "
+                       "or choose another --out")
+    algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
+    features = _task_features(req.suite, req.task_ids, req.data, req.config)
+    results = RunResults(
+        suite=req.suite, algo=req.algo, task_ids=list(req.task_ids),
+        instructions=[features[k].instruction for k in range(len(req.task_ids))],
+        config=req.config.to_dict(), seed=req.config.seed, provenance=provenance(),
+        data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options),
+    )
+    results.save(req.out)
+    return _continue(Path(req.out), results, features, events)
+
+
+def resume_run(out: Path, events: Events = Events()) -> RunResults:
+    """Continue the run in ``out`` from its last finished task."""
+    results = RunResults.load(out)
+    config = RunConfig.from_dict(results.config)
+    features = _task_features(results.suite, results.task_ids, Path(results.data), config)
+    return _continue(Path(out), results, features, events)
+
+
+def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
+    features = {k: find_task_features(data, suite, t, config.policy.visual) for k, t in enumerate(task_ids)}
+    profiles = {f.render_profile for f in features.values()}
+    if len(profiles) > 1:
+        raise T2SError(f"the demos of these tasks were rendered with different profiles {sorted(profiles)}; "
+                       "one run evaluates with one render profile: regenerate them with one --render-profile")
+    return features
+
+
+def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures], events: Events) -> RunResults:
+    config = RunConfig.from_dict(results.config)
+    algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
+    algo.features = features
+    start = results.finished_tasks
+    if start:
+        algo.load_state_dict(_load_checkpoint(checkpoint_path(out, start - 1)))
+    # Evaluations of a task that was cut short are redone, as are its statistics.
+    results.evaluations = [e for e in results.evaluations if e.after_task < start]
+    results.train = results.train[:start]
+    evaluator = Evaluator(results, features, config)
+    try:
+        if algo.joint:
+            _learn_jointly(algo, results, features, config, evaluator, out, events)
+        else:
+            for k in range(start, len(results.task_ids)):
+                _learn_task(k, algo, results, features, config, evaluator, out, events)
+    finally:
+        evaluator.close()
+    return results
+
+
+def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, TaskFeatures],
+                   config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
+    """Multitask: one training stage on every task's windows, then every task evaluated."""
+    last = len(results.task_ids) - 1
+    if results.finished_tasks == last + 1:
+        return
+    events.task_started(0, 1, f"all {last + 1} tasks at once")
+    torch.manual_seed(derived_seed(config.seed, 0))
+    algo.policy.fit_proprio_normalisation(np.concatenate([f.proprio for f in features.values()]))
+    everything = WindowDataset(features, config.policy.history, config.policy.chunk)
+    stats = train_task(algo.policy, 0, everything, config.train, np.random.default_rng(derived_seed(config.seed, 0, 1)),
+                       lambda s: events.epoch_done(0, s))
+    _finish_stage(last, list(range(last + 1)), [stats], algo, results, evaluator, out, events)
+
+
+def _finish_stage(k: int, evaluate: list[int], stats: list, algo: Algorithm, results: RunResults,
+                  evaluator: Evaluator, out: Path, events: Events) -> None:
+    """Evaluate the tasks of row k, checkpoint, then count the stage finished (in that order)."""
+    for j in evaluate:
+        evaluation = evaluator.run(algo, after_task=k, epoch=None, task=j)
+        results.evaluations.append(evaluation)
+        results.save(out)
+        events.evaluated(evaluation)
+    with atomic_path(checkpoint_path(out, k)) as tmp:
+        torch.save(algo.state_dict(), tmp)
+    results.train.extend([vars(s) for s in run] for run in stats)
+    results.extra = algo.report()
+    results.finished_tasks = k + 1
+    results.save(out)
+
+
+def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int, TaskFeatures],
+                config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
+    events.task_started(k, len(results.task_ids), features[k].instruction)
+    torch.manual_seed(derived_seed(config.seed, k))
+    if k == 0:
+        algo.policy.fit_proprio_normalisation(features[0].proprio)
+    algo.start_task(k, features[k])
+    current = WindowDataset({k: features[k]}, config.policy.history, config.policy.chunk)
+    best: dict[str, Any] = {"rate": -1.0, "state": None}
+    when = eval_epochs(config)
+
+    def after_epoch(stats: EpochStats) -> None:
+        events.epoch_done(k, stats)
+        if stats.epoch not in when:
+            return
+        evaluation = evaluator.run(algo, after_task=k, epoch=stats.epoch, task=k)
+        results.evaluations.append(evaluation)
+        results.save(out)
+        events.evaluated(evaluation)
+        if config.eval.keep_best and evaluation.rate > best["rate"]:
+            best.update(rate=evaluation.rate, state=algo.snapshot())
+
+    stats = train_task(algo.policy, k, algo.training_data(k, current), config.train,
+                       np.random.default_rng(derived_seed(config.seed, k, 1)), after_epoch, algo.extra_loss(k),
+                       algo.after_step)
+    if best["state"] is not None:
+        algo.restore(best["state"])
+    algo.end_task(k, current)
+    _finish_stage(k, [k, *range(k)], [stats], algo, results, evaluator, out, events)  # k's envs are up
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise T2SError(f"{path} is missing: the run cannot resume without the last finished task's checkpoint")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # truncation, foreign pickles
+        raise T2SError(f"cannot read {path} ({err}); delete the run or restore the file") from None
+
+
+class Evaluator:
+    """Evaluations of a run: one env pool at a time (the task being evaluated), one encoder."""
+
+    def __init__(self, results: RunResults, features: dict[int, TaskFeatures], config: RunConfig) -> None:
+        from t2s.models.encoders import VisionEncoder
+
+        self.results, self.features, self.config = results, features, config
+        size = features[0].meta["image_size"][0]
+        self.vision = VisionEncoder(form=config.policy.visual, image_size=size)
+        self.pool = None
+
+    def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
+        from t2s.envs.rollout import PolicyActor
+        from t2s.envs.suites import evaluation_init_states
+
+        task_id = self.results.task_ids[task]
+        pool = self._pool(task_id)
+        states = evaluation_init_states(self.results.suite, task_id)
+        episodes = min(self.config.eval.episodes, len(states))
+        actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language, self.vision,
+                            greedy=self.config.eval.greedy)
+        start = time.perf_counter()
+        with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
+            torch.manual_seed(derived_seed(self.config.seed, after_task, epoch or 0, task))
+            with algo.evaluating(task):
+                episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
+                                                self.config.seed)
+        return Evaluation(
+            after_task=after_task, epoch=epoch, task=task, episodes=episodes,
+            successes=sum(r.success for r in episode_results),
+            episode_results=[r.to_dict() for r in episode_results],
+            seconds=time.perf_counter() - start,
+        )
+
+    def _pool(self, task_id: int):
+        from t2s.envs.rollout import EnvPool, EnvSpec
+
+        f = next(f for f in self.features.values() if f.task_id == task_id)
+        spec = EnvSpec(self.results.suite, task_id, f.meta["image_size"][0], f.render_profile)
+        if self.pool is None or self.pool.spec != spec:
+            self.close()
+            self.pool = EnvPool(spec, min(self.config.eval.workers, self.config.eval.episodes))
+        return self.pool
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None

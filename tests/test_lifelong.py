@@ -1,0 +1,107 @@
+"""The lifelong runner: every algorithm on two tasks (smoke), resume equality, the registry."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import SMALL_SUITE, SMALL_TASK
+
+from t2s import T2SError
+from t2s.data.features import build_features
+from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
+from t2s.lifelong.config import profile
+from t2s.lifelong.results import RunResults
+from t2s.lifelong.runner import RunRequest, checkpoint_path, start_run
+
+#: Two "tasks" of the run: the same demos learnt twice (positions 0 and 1), so two real
+#: tasks' worth of protocol runs on one small dataset.
+TASKS = [SMALL_TASK, SMALL_TASK]
+
+
+@pytest.fixture(scope="module")
+def data(small_demos: Path) -> Path:
+    build_features(small_demos)
+    return small_demos
+
+
+def _request(data: Path, out: Path, algo: str, **options) -> RunRequest:
+    config = profile("smoke").with_overrides(train={"epochs": 1}, eval={"episodes": 1, "max_steps": 3, "workers": 1})
+    return RunRequest(SMALL_SUITE, algo, TASKS, data, out, config, options)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_every_algorithm_runs_the_protocol_on_two_tasks(data: Path, tmp_path: Path, algo: str):
+    results = start_run(_request(data, tmp_path / algo, algo))
+    assert results.finished_tasks == 2
+    stored = RunResults.load(tmp_path / algo)
+    assert stored.config["profile"] == "smoke" and stored.provenance["versions"]["torch"] == torch.__version__
+    if stored.joint:
+        assert [(e.after_task, e.task) for e in stored.evaluations] == [(1, 0), (1, 1)]
+        assert 0.0 <= stored.final_success() <= 1.0
+        return
+    rows = [(e.after_task, e.epoch, e.task) for e in stored.evaluations]
+    assert rows == [(0, 1, 0), (0, None, 0), (1, 1, 1), (1, None, 1), (1, None, 0)]
+    assert all(len(e.episode_results) == e.episodes == 1 for e in stored.evaluations)
+    assert len(stored.metrics().per_task) == 2 and checkpoint_path(tmp_path / algo, 1).is_file()
+
+
+def test_t2s_old_task_outputs_survive_the_run_bit_for_bit(data: Path, tmp_path: Path):
+    """The T2S invariant through the whole runner: learning task 1 leaves task 0's policy as it was."""
+    from t2s.models.policy import T2SPolicy
+
+    out = tmp_path / "run"
+    start_run(_request(data, out, "t2s"))
+    outputs = []
+    for k in (0, 1):
+        policy = T2SPolicy(profile("smoke").policy, num_tasks=2)
+        policy.load_state_dict(torch.load(checkpoint_path(out, k), weights_only=False)["policy"])
+        policy.eval()
+        with torch.no_grad():
+            outputs.append(policy(policy.dummy_batch(3, 2, seed=1), 0)["features"])
+    assert torch.equal(outputs[0], outputs[1])
+
+
+def test_unknown_algorithm_and_options_are_clear_errors():
+    with pytest.raises(T2SError, match="unknown algorithm 'nope'.*t2s"):
+        algorithm_class("nope")
+    with pytest.raises(T2SError, match="no option"):
+        algorithm_class("ewc")(profile("smoke"), 2, lamda=3)
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_results(cli, data: Path, tmp_path: Path):
+    common = ["run", "--suite", SMALL_SUITE, "--tasks", f"{SMALL_TASK},{SMALL_TASK}", "--algo", "er",
+              "--profile", "smoke", "--data", str(data), "--set", "train.epochs=1", "--set", "eval.episodes=1",
+              "--set", "eval.max_steps=3", "--set", "eval.workers=1"]
+    whole = tmp_path / "whole"
+    assert cli(*common, "--out", str(whole)).returncode == 0
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "t2s.cli.main", *common, "--out", str(cut)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while not checkpoint_path(cut, 0).exists():
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    time.sleep(1.0)  # into task 1
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert RunResults.load(cut).finished_tasks <= 1
+    resumed = cli("run", "--resume", str(cut))
+    assert resumed.returncode == 0, resumed.stderr
+    a, b = RunResults.load(whole), RunResults.load(cut)
+    assert a.matrix() == b.matrix()
+    strip = lambda r: [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
+                       for e in r.evaluations]  # noqa: E731
+    assert strip(a) == strip(b)
+    final_a, final_b = (torch.load(checkpoint_path(d, 1), weights_only=False)["policy"] for d in (whole, cut))
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
+    again = cli(*common, "--out", str(cut))
+    assert again.returncode == 2 and "--resume" in again.stderr
