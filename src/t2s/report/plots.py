@@ -1,0 +1,94 @@
+"""Matplotlib figures of one run (Agg backend: files only, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from t2s.files import atomic_path  # noqa: E402
+from t2s.lifelong.results import RunResults  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def success_matrix(run: RunResults, path: Path) -> Path:
+    """Heatmap of r[i][j] (%), the entries written in the cells."""
+    m = np.array([[np.nan if v is None else 100 * v for v in row] for row in run.matrix()], dtype=float)
+    size = max(3.0, 0.55 * len(m) + 1.5)
+    fig, ax = plt.subplots(figsize=(size + 1, size))
+    image = ax.imshow(m, vmin=0, vmax=100, cmap="viridis")
+    for (i, j), v in np.ndenumerate(m):
+        if not np.isnan(v):
+            ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="white" if v < 60 else "black", fontsize=8)
+    ticks = range(len(m))
+    ax.set_xticks(ticks, [str(t + 1) for t in ticks])
+    ax.set_yticks(ticks, [str(t + 1) for t in ticks])
+    ax.set_xlabel("task evaluated")
+    ax.set_ylabel("after learning task")
+    ax.set_title(f"{run.algo} on {run.suite}: success %")
+    fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+    return _save(fig, path)
+
+
+def learning_curves(run: RunResults, path: Path) -> Path:
+    """Success of the current task at each in-training evaluation, one line per task."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for k in range(run.finished_tasks):
+        curve = run.curve(k)
+        if curve:
+            ax.plot([e.epoch for e in curve], [100 * e.rate for e in curve], marker="o", label=f"task {k + 1}")
+    ax.set_xlabel("epoch")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel("current-task success %")
+    ax.set_ylim(-3, 103)
+    ax.set_title(f"{run.algo} on {run.suite}: learning the current task")
+    if run.finished_tasks:
+        ax.legend(fontsize=7, ncol=2, loc="lower right")
+    return _save(fig, path)
+
+
+def token_usage(run: RunResults, path: Path) -> Path | None:
+    """T2S: shared and specific tokens per task, summed over layers, and the trainable fraction."""
+    tokens = run.extra.get("tokens")
+    if not tokens:
+        return None
+    tasks = sorted(tokens, key=int)
+    layers = sorted(tokens[tasks[0]])
+    shared = np.array([[tokens[t][layer]["shared"] for layer in layers] for t in tasks])
+    specific = np.array([[tokens[t][layer]["specific"] for layer in layers] for t in tasks])
+    x = np.arange(len(tasks))
+    fig, (left, mid, right) = plt.subplots(1, 3, figsize=(15, 4.5), layout="constrained",
+                                           gridspec_kw={"width_ratios": [1, 2, 1]})
+    left.bar(x, specific.sum(1), label="specific (trained)")
+    left.bar(x, shared.sum(1), bottom=specific.sum(1), label="shared (frozen)")
+    left.set_xticks(x, [str(int(t) + 1) for t in tasks])
+    left.set_xlabel("task")
+    left.set_ylabel("tokens, all layers")
+    left.legend(fontsize=7)
+    share = shared / np.maximum(shared + specific, 1)
+    image = mid.imshow(share, aspect="auto", vmin=0, vmax=1, cmap="magma")
+    mid.set_yticks(x, [str(int(t) + 1) for t in tasks])
+    mid.set_xticks(range(len(layers)), [n.removeprefix("transformer.") for n in layers], rotation=90, fontsize=6)
+    mid.set_ylabel("task")
+    mid.set_title("shared fraction of each layer's active tokens", fontsize=9)
+    fig.colorbar(image, ax=mid, location="left", fraction=0.03, pad=0.08)
+    fraction = specific.sum(1) / np.maximum((shared + specific).sum(1), 1)
+    right.plot(x, 100 * fraction, marker="o")
+    right.set_xticks(x, [str(int(t) + 1) for t in tasks])
+    right.set_ylim(0, 105)
+    right.set_xlabel("task")
+    right.set_ylabel("trainable % of active tokens")
+    right.set_title("trained / active, all layers", fontsize=9)
+    fig.suptitle(f"T2S token usage on {run.suite}")
+    return _save(fig, path)

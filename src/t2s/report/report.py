@@ -1,0 +1,100 @@
+"""``report.md``: Table I of the paper from stored runs, each run's matrix and plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+from t2s import T2SError
+from t2s.files import write_text
+from t2s.lifelong.results import RunResults
+from t2s.report import plots
+
+SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
+
+
+def _mean_se(values: list[float | None]) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    mean = 100 * sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.1f}"
+    var = sum((100 * v - mean) ** 2 for v in values) / (len(values) - 1)
+    return f"{mean:.1f} ± {math.sqrt(var / len(values)):.1f}"
+
+
+def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
+    if run.joint:
+        return run.final_success(), None, None
+    m = run.metrics(diag)
+    return m.fwt, m.nbt, m.auc
+
+
+def table_one(runs: list[RunResults], diag: str) -> str:
+    """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs."""
+    groups: dict[tuple[str, str], list[tuple]] = defaultdict(list)
+    for run in runs:
+        groups[(run.algo, run.suite)].append(_row_metrics(run, diag))
+    suites = sorted({s for _, s in groups}, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else 9, s))
+    algos = sorted({a for a, _ in groups})
+    header = "| algorithm | " + " | ".join(f"{s} FWT ↑ | NBT ↓ | AUC ↑" for s in suites) + " |"
+    lines = [header, "|---|" + "---|---|---|" * len(suites)]
+    for algo in algos:
+        cells = []
+        for suite in suites:
+            rows = groups.get((algo, suite), [])
+            cells += [_mean_se([r[i] for r in rows]) for i in range(3)] if rows else ["", "", ""]
+            if rows:
+                cells[-3] += f" (n={len(rows)})" if len(rows) > 1 else ""
+        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _matrix_md(run: RunResults) -> str:
+    matrix = run.matrix()
+    lines = ["| after \\ task | " + " | ".join(str(j + 1) for j in range(len(matrix))) + " |",
+             "|---|" + "---|" * len(matrix)]
+    for i, row in enumerate(matrix):
+        lines.append(f"| {i + 1} | " + " | ".join("" if v is None else f"{100 * v:.0f}" for v in row) + " |")
+    return "\n".join(lines)
+
+
+def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
+    """Write ``out/report.md`` and the plots of every run; returns the report's path."""
+    if not run_dirs:
+        raise T2SError("give at least one run directory")
+    runs = [RunResults.load(d) for d in run_dirs]
+    unfinished = [str(d) for d, r in zip(run_dirs, runs) if r.finished_tasks < len(r.task_ids)]
+    if unfinished:
+        raise T2SError(f"unfinished run(s): {', '.join(unfinished)}; finish them with `t2s run --resume RUN`")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = [
+        "# t2s report", "",
+        f"Success rates in %. Diagonal r[m][m] read as `{diag}` (`t2s metrics --diag`); NBT averages "
+        "tasks 1..M−1; mean ± standard error where several runs share suite and algorithm. "
+        "Multitask rows give the mean final success in the FWT column (no transfer metrics).", "",
+        table_one(runs, diag), "",
+    ]
+    for i, (run_dir, run) in enumerate(zip(run_dirs, runs)):
+        name = f"{i + 1:02d}_{run.suite}_{run.algo}_seed{run.seed}"
+        figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
+                   plots.learning_curves(run, out / f"{name}_curves.png")]
+        tokens = plots.token_usage(run, out / f"{name}_tokens.png")
+        figures += [tokens] if tokens else []
+        config = run.config
+        parts += [
+            f"## {run.algo} on {run.suite}, seed {run.seed}", "",
+            f"Run `{run_dir}`; profile `{config['profile']}`, {config['train']['epochs']} epochs, "
+            f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
+            f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
+            _matrix_md(run), "",
+            *[f"![{f.stem}]({f.name})" for f in figures], "",
+        ]
+    path = out / "report.md"
+    write_text(path, "\n".join(parts) + "\n")
+    write_text(out / "report.json", json.dumps({"runs": [str(d) for d in run_dirs], "diag": diag}, indent=2) + "\n")
+    return path

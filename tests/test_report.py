@@ -1,0 +1,54 @@
+"""Reports: Table I with mean ± standard error over seeds, matrices, and PNGs that parse."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import pytest
+
+from t2s import T2SError
+from t2s.lifelong.results import Evaluation, RunResults
+from t2s.report import write_report
+
+
+def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False) -> Path:
+    """A finished two-task run with the given success matrix (epoch-1 evaluations too)."""
+    run = RunResults("libero_goal", algo, [8, 3], ["a", "b"], {"profile": "smoke", "train": {"epochs": 2},
+                     "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2)
+    for i, row in enumerate(rates):
+        run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2)))
+        for j in range(i + 1):
+            run.evaluations.append(Evaluation(i, None, j, 10, round(10 * row[j])))
+    if tokens:
+        layer = {"task": 0, "shared": 0, "specific": 4, "trainable_fraction": 1.0, "pool_fraction": 0.5}
+        later = {"task": 1, "shared": 2, "specific": 2, "trainable_fraction": 0.5, "pool_fraction": 0.25}
+        run.extra = {"tokens": {"0": {"proprio": layer, "head_map": layer},
+                                "1": {"proprio": later, "head_map": later}}}
+    run.save(tmp / name)
+    return tmp / name
+
+
+def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
+    runs = [
+        _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True),
+        _run(tmp_path, "t2s1", "t2s", 1, [[0.6], [0.6, 0.7]], tokens=True),
+        _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]]),
+    ]
+    path = write_report(runs, tmp_path / "report")
+    text = path.read_text()
+    # FWT: seeds 0 and 1 give 85 and 65 -> mean 75, standard error 10; NBT 0 for both
+    assert "| t2s | 75.0 ± 10.0 (n=2) | 0.0 ± 0.0 | " in text
+    assert "| sequential | 90.0 | 80.0 | 70.0 |" in text  # AUC: mean((90+10)/2, 90)
+    pngs = sorted((tmp_path / "report").glob("*.png"))
+    assert len(pngs) == 3 * 2 + 2, [p.name for p in pngs]  # matrix + curves each, tokens for T2S
+    for png in pngs:
+        assert png.name in text
+        assert mpimg.imread(png).shape[0] > 100
+
+
+def test_unfinished_runs_are_refused(tmp_path: Path):
+    run = RunResults("libero_goal", "t2s", [8, 3], ["a", "b"], {}, 0, {}, finished_tasks=1)
+    run.save(tmp_path / "half")
+    with pytest.raises(T2SError, match="--resume"):
+        write_report([tmp_path / "half"], tmp_path / "out")
