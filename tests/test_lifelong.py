@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SMALL_SUITE, SMALL_TASK
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 
 from t2s import T2SError
 from t2s.data.features import build_features
@@ -105,3 +105,17 @@ def test_killed_run_resumes_to_the_same_results(cli, data: Path, tmp_path: Path)
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
     again = cli(*common, "--out", str(cut))
     assert again.returncode == 2 and "--resume" in again.stderr
+
+
+@pytest.mark.slow
+def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    args = ["reproduce", "--suite", SMALL_SUITE, "--tasks", str(SMALL_TASK), "--profile", "smoke",
+            "--demos-per-task", "2", "--image-size", str(SMALL_SIZE), "--data", str(data), "--out", str(out), "--set", "eval.episodes=1",
+            "--set", "eval.max_steps=3", "--set", "train.epochs=1"]
+    done = cli(*args)
+    assert done.returncode == 0, done.stderr
+    assert f"report: {out / 'report' / 'report.md'}" in done.stdout.replace("\n", "")
+    assert (out / "report" / "report.md").is_file() and RunResults.load(out).finished_tasks == 1
+    again = cli(*args)  # every stage finds its work done
+    assert again.returncode == 0, again.stderr

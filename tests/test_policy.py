@@ -98,7 +98,8 @@ def test_every_parameter_is_a_pool_token():
     layers = pattention_layers(policy).values()
     pool = {id(p) for layer in layers for blocks in (layer.key_blocks, layer.value_blocks) for p in blocks}
     assert {id(p) for p in policy.parameters()} == pool
-    assert {id(b) for b in policy.buffers()} == {id(b) for layer in layers for b in layer.buffers()}
+    statistics = {id(policy.proprio_mean), id(policy.proprio_std)}  # fixed input standardisation
+    assert {id(b) for b in policy.buffers()} == {id(b) for layer in layers for b in layer.buffers()} | statistics
     assert len(layers) == 4 + 5 * policy.config.n_layers + 1  # inputs, q/k/v/out/ffn per block, head
     expected = {id(layer.key_blocks[1]) for layer in layers} | {id(layer.value_blocks[1]) for layer in layers}
     assert {id(p) for p in policy.trainable_parameters()} == expected

@@ -36,7 +36,7 @@ def build(data: Path = DATA, cache: Path = CACHE, vision: str = VISION,
     for bar in bars:
         bar.close()
     built = sum(now for _, now in results)
-    _table([open_features(path) for path, _ in results], f"{built} built, {len(results) - built} already cached "
+    print_table([open_features(path) for path, _ in results], f"{built} built, {len(results) - built} already cached "
            f"in {time.perf_counter() - start:.0f} s")
 
 
@@ -45,10 +45,10 @@ def info(data: Path = DATA, cache: Path = CACHE, vision: str = VISION) -> None:
     """Show the cached features of a dataset (an error names any file still to build)."""
     from t2s.data.features import load_features
 
-    _table(load_features(data, cache, vision), "")
+    print_table(load_features(data, cache, vision), "")
 
 
-def _table(features, caption: str) -> None:
+def print_table(features, caption: str) -> None:
     from t2s.data.features import describe
 
     rows = describe(features)

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
-from t2s.cli import demos, envs, experts, features, metrics, report, run, train
+from t2s.cli import demos, envs, experts, features, metrics, report, reproduce, run, train
 
 app = typer.Typer(
     help="T2S: lifelong robot imitation learning on LIBERO.",
@@ -27,6 +27,7 @@ app.command("eval")(train.evaluate)
 app.command("metrics")(metrics.metrics)
 app.command("run")(run.run)
 app.command("report")(report.report)
+app.command("reproduce")(reproduce.reproduce)
 
 console = Console()
 

@@ -48,7 +48,7 @@ def run(
     """Learn the tasks one after another; evaluate, checkpoint and record everything."""
     from t2s.lifelong.runner import RunRequest, resume_run, start_run
 
-    events = _events()
+    events = progress_events()
     if resume is not None:
         results = resume_run(resume, events)
         out = resume
@@ -57,10 +57,10 @@ def run(
             raise T2SError("give --suite and --out for a new run (or --resume RUN to continue one)")
         req = RunRequest(suite=suite, algo=algo, task_ids=task_order(suite, tasks, order, order_seed),
                          data=data or Path("data/demos") / suite, out=out,
-                         config=_config(profile, seed, overrides), algo_options=_options(algo, option, mu,
+                         config=_config(profile, seed, overrides), algo_options=algo_options(algo, option, mu,
                                                                                           guidance, naive_tokens))
         results = start_run(req, events)
-    _summary(results, out)
+    print_summary(results, out)
 
 
 def _config(profile: str, seed: int, overrides: list[str] | None):
@@ -69,7 +69,7 @@ def _config(profile: str, seed: int, overrides: list[str] | None):
     return get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
 
 
-def _options(algo: str, items: list[str] | None, mu, guidance, naive_tokens) -> dict:
+def algo_options(algo: str, items: list[str] | None, mu, guidance, naive_tokens) -> dict:
     import json
 
     options = {}
@@ -89,7 +89,7 @@ def _options(algo: str, items: list[str] | None, mu, guidance, naive_tokens) -> 
     return {**options, **given}
 
 
-def _events():
+def progress_events():
     from tqdm import tqdm
 
     from t2s.lifelong.runner import Events
@@ -113,7 +113,7 @@ def _events():
     return Events(task_started, epoch_done, evaluated)
 
 
-def _summary(results, out: Path) -> None:
+def print_summary(results, out: Path) -> None:
     matrix = results.matrix()
     table = Table(title=f"{results.algo} on {results.suite}: success % after each task (rows)")
     table.add_column("after")

@@ -33,6 +33,10 @@ class EnvConfig:
     cameras: bool = True
     image_size: int = 128
     render_profile: str = "fast"
+    # Std (rad) of the Gaussian noise robosuite adds to the robot's joints at each reset
+    # (its "default"). LIBERO's wrapper turns it off, but LIBERO's evaluation init states
+    # do vary the arm (~0.01-0.02 rad): demos from one exact pose do not cover them.
+    robot_init_noise: float = 0.02
 
 
 #: Where each observation of a LIBERO demo file comes from in a robosuite observation
@@ -80,6 +84,9 @@ class LiberoEnv:
             camera_widths=config.image_size,
             control_freq=CONTROL_FREQ,
             hard_reset=False,
+            initialization_noise=(
+                {"magnitude": config.robot_init_noise, "type": "gaussian"} if config.robot_init_noise > 0 else None
+            ),
         )
         np.random.seed(seed)
         with contextlib.redirect_stdout(io.StringIO()):
@@ -205,11 +212,13 @@ def make_env(
     image_size: int = 128,
     render_profile: str = "fast",
     seed: int = 0,
+    robot_init_noise: float = EnvConfig.robot_init_noise,
 ) -> LiberoEnv:
     """The one way t2s creates a LIBERO environment."""
     if image_size < 8:
         raise T2SError(f"image size {image_size} is too small; use at least 8 (LIBERO uses 128)")
-    config = EnvConfig(cameras=cameras, image_size=image_size, render_profile=render_profile)
+    config = EnvConfig(cameras=cameras, image_size=image_size, render_profile=render_profile,
+                       robot_init_noise=robot_init_noise)
     return LiberoEnv(get_task(suite, task_id), config, seed=seed)
 
 

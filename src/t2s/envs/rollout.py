@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from t2s import T2SError
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
 
@@ -111,7 +112,7 @@ class _Worker:
         child.close()
         kind, payload = self._receive()
         if kind != "ready":
-            raise RuntimeError(f"the evaluation env for {self.spec} did not start:\n{payload}")
+            raise T2SError(f"the evaluation env for {self.spec} did not start (run `t2s envs check`):\n{payload}")
 
     def _receive(self) -> tuple[str, Any]:
         try:
@@ -223,10 +224,16 @@ class EnvPool:
 
 
 class PolicyActor:
-    """A trained policy as an ``ActionSource``: frozen encoders, one history per env slot."""
+    """A trained policy as an ``ActionSource``: frozen encoders, one history per env slot.
 
-    def __init__(self, policy, task: int, language: np.ndarray, vision, greedy: bool = False) -> None:
+    ``binary_gripper``: send the gripper command's sign, as the demonstrations do (DESIGN
+    §9); an ensembled or regressed command near 0 would leave the gripper half shut.
+    """
+
+    def __init__(self, policy, task: int, language: np.ndarray, vision, greedy: bool = False,
+                 binary_gripper: bool = True) -> None:
         self.policy, self.task, self.language, self.vision, self.greedy = policy, task, language, vision, greedy
+        self.binary_gripper = binary_gripper
         self.histories: dict[int, Any] = {}
 
     def start(self, slot: int) -> None:
@@ -240,4 +247,7 @@ class PolicyActor:
         for history, o, f in zip(histories, obs, features):
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
-        return self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
+        actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
+        if self.binary_gripper:  # demos command the gripper fully open or closed; averaging blurs it
+            actions[:, -1] = np.where(actions[:, -1] >= 0, 1.0, -1.0)
+        return actions

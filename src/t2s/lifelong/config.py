@@ -25,6 +25,11 @@ class TrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 100.0
     threads: int = 1  # torch intra-op threads; one is fastest for these small models here
+    # Gaussian noise added to the cached features (std, in feature units; EfficientNet-Lite0
+    # pooled features have std ~0.9) and to standardised proprioception while training:
+    # the frozen features of a rollout never equal a demo's exactly.
+    feature_noise: float = 0.0
+    proprio_noise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -84,8 +89,12 @@ def profile(name: str, seed: int = 0) -> RunConfig:
 
 #: name -> (policy profile, TrainConfig fields, EvalConfig fields)
 PROFILES: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
-    "paper": ("paper", {}, {"workers": 2}),
+    # LIBERO's protocol with the paper's policy (LIBERO's sizes, MSE head).
+    "paper": ("paper", {}, {}),
+    # 2 CPU cores: a smaller transformer learns a task in ~5 min at a 10x larger lr; the
+    # current task is evaluated after epoch 1 and at the end, 10 episodes per evaluation.
     "laptop": ("laptop", {"epochs": 20, "lr": 1e-3, "lr_min": 1e-4, "batch_size": 64},
-               {"every": 10, "max_steps": 400}),
+               {"episodes": 10, "every": 20}),
+    # CI: seconds per task; numbers mean nothing, every code path runs.
     "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3}, {"episodes": 2, "max_steps": 20, "every": 1}),
 }

@@ -41,6 +41,17 @@ def make_optimizer(params: list[nn.Parameter], config: TrainConfig, total_steps:
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
+def perturb(batch: dict[str, Tensor], policy: nn.Module, config: TrainConfig) -> dict[str, Tensor]:
+    """The batch with the configured input noise (drawn from torch's seeded generator)."""
+    if config.feature_noise <= 0 and config.proprio_noise <= 0:
+        return batch
+    batch = dict(batch)
+    for key in ("agentview", "eye_in_hand"):
+        batch[key] = batch[key] + config.feature_noise * torch.randn_like(batch[key])
+    batch["proprio"] = batch["proprio"] + config.proprio_noise * policy.proprio_std * torch.randn_like(batch["proprio"])
+    return batch
+
+
 def train_task(
     policy: nn.Module,
     task: int,
@@ -66,7 +77,7 @@ def train_task(
             policy.train()
             start, total, count = time.perf_counter(), 0.0, 0
             for batch in data.batches(config.batch_size, rng):
-                loss = policy.loss(batch, task)
+                loss = policy.loss(perturb(batch, policy, config), task)
                 if extra_loss is not None:
                     loss = loss + extra_loss()
                 optimizer.zero_grad(set_to_none=True)

@@ -172,9 +172,10 @@ class Policy(nn.Module):
         with torch.random.fork_rng(devices=[]):  # the same config gives the same initial values
             torch.manual_seed(c.seed)
             self.language = make(c.language_dim, c.d_model, c.input_tokens, False)
-            self.proprio = make(c.proprio_dim, c.d_model, c.input_tokens, False)
-            self.agentview = make(c.visual_dim, c.d_model, c.input_tokens, False)
-            self.eye_in_hand = make(c.visual_dim, c.d_model, c.input_tokens, False)
+            # Observation maps see one constant channel more (see ``_with_constant``).
+            self.proprio = make(c.proprio_dim + 1, c.d_model, c.input_tokens, False)
+            self.agentview = make(c.visual_dim + 1, c.d_model, c.input_tokens, False)
+            self.eye_in_hand = make(c.visual_dim + 1, c.d_model, c.input_tokens, False)
             self.transformer = TemporalTransformer(
                 c.n_layers, c.d_model, c.n_heads, c.head_dim, c.attn_tokens, c.ffn_tokens, c.dropout, make
             )
@@ -197,8 +198,8 @@ class Policy(nn.Module):
         b, t = batch["proprio"].shape[:2]
         language = self.language(batch["language"].to(ref), task)[:, None, None].expand(b, t, 1, -1)
         proprio = (batch["proprio"].to(ref) - self.proprio_mean) / self.proprio_std
-        proprio = self.proprio(proprio, task).unsqueeze(2)
-        views = [self._view(layer, batch[key].to(ref), task)
+        proprio = self.proprio(_with_constant(proprio), task).unsqueeze(2)
+        views = [self._view(layer, _with_constant(batch[key].to(ref)), task)
                  for key, layer in (("agentview", self.agentview), ("eye_in_hand", self.eye_in_hand))]
         x = torch.cat([language, proprio, *views], dim=2)
         return x + sinusoid(t, self.config.d_model, device=x.device).to(x)[:, None]
@@ -433,6 +434,18 @@ class History:
         actions = torch.stack([self.predictions[s][self.step - s] for s in made])
         weights = torch.exp(-decay * torch.arange(len(made), dtype=torch.float32))
         return ((weights[:, None] * actions).sum(0) / weights.sum()).clamp(-1.0, 1.0)
+
+
+def _with_constant(x: Tensor) -> Tensor:
+    """``x`` with a channel of ones appended.
+
+    A Pattention with L2-normalised scores is blind to its input's scale (f(αx) = f(x)):
+    standardised proprioception near its mean would leave only a noisy direction, and a
+    rollout's small deviations from the demos swung the actions (T2S failed every closed-loop
+    episode while the Linear twin, which has biases, succeeded). The constant channel anchors
+    the scale, as a bias does; the Linear twin gets it too, so both see the same inputs.
+    """
+    return torch.cat([x, torch.ones_like(x[..., :1])], dim=-1)
 
 
 def _pad_steps(x: Tensor, steps: int) -> Tensor:

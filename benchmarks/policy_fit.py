@@ -1,0 +1,88 @@
+"""How well policy variants fit one task's demos: the normalisation Θ, heads, the Linear twin.
+
+Trains each variant for --epochs on the cached features of one task (laptop profile,
+batch 64, AdamW at --lr) and reports the per-dimension MSE of the greedy action chunks on
+512 training windows, against the actions' own variance (what predicting the mean gives).
+This separates "cannot learn" from "learns but fails in closed loop". Closed-loop success
+is measured with `t2s train` + `t2s eval`. Writes benchmarks/results/policy_fit.md.
+
+Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos/libero_goal [--epochs 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import load_features
+from t2s.lifelong.config import TrainConfig
+from t2s.lifelong.trainer import train_task
+from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
+
+RESULTS = Path(__file__).resolve().parent / "results"
+VARIANTS = {
+    "T2S, softmax (the paper's Θ), MSE": ("t2s", {"normalisation": "softmax"}),
+    "T2S, L2-norm + GeLU (Tokenformer's Θ), MSE": ("t2s", {"normalisation": "l2_gelu"}),
+    "T2S, L2-norm + GeLU, GMM head": ("t2s", {"normalisation": "l2_gelu", "head": "gmm"}),
+    "Linear twin, MSE": ("linear", {}),
+}
+
+
+def fit(features, kind: str, overrides: dict, epochs: int, lr: float) -> tuple[np.ndarray, float, float]:
+    config = PolicyConfig.profile("laptop", **overrides)
+    torch.manual_seed(0)
+    policy = T2SPolicy(config, 1) if kind == "t2s" else LinearPolicy(config)
+    policy.fit_proprio_normalisation(features.proprio)
+    if kind == "t2s":
+        policy.add_task(0, features.language)
+    data = WindowDataset({0: features}, config.history, config.chunk)
+    start = time.perf_counter()
+    stats = train_task(policy, 0, data, TrainConfig(epochs=epochs, lr=lr, lr_min=lr / 10, batch_size=64),
+                       np.random.default_rng(0))
+    batch = data.gather(np.random.default_rng(1).choice(len(data), 512, replace=False))
+    policy.eval()
+    with torch.no_grad():
+        pred = policy.head.predict(policy(batch, 0), greedy=True)
+    err = ((pred - batch["actions"]) ** 2)[batch["mask"]].mean(0).numpy()
+    return err, stats[-1].loss, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--task", type=int, default=None, help="Task id in the directory (default: the first).")
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    tasks = load_features(args.data)
+    features = next(f for f in tasks if args.task is None or f.task_id == args.task)
+    variance = features.actions.var(0)
+    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    lines = [
+        "# Policy fit: greedy action MSE on training windows", "",
+        f"Data: {features.suite} task {features.task_id} ({len(features.lengths)} demos); laptop profile, "
+        f"{args.epochs} epochs, lr {args.lr}, batch 64; load average {load}.",
+        f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} --epochs {args.epochs} --lr {args.lr}`", "",
+        "| variant | MSE x, y, z | MSE gripper | mean MSE (7 dims) | final loss | train s |", "|---|---|---|---|---|---|",
+        f"| predicting the mean (action variance) | {', '.join(f'{v:.3f}' for v in variance[:3])} | "
+        f"{variance[6]:.3f} | {variance.mean():.4f} | | |",
+    ]
+    for name, (kind, overrides) in VARIANTS.items():
+        err, loss, seconds = fit(features, kind, overrides, args.epochs, args.lr)
+        lines.append(f"| {name} | {', '.join(f'{v:.3f}' for v in err[:3])} | {err[6]:.3f} | {err.mean():.4f} | "
+                     f"{loss:.3f} | {seconds:.0f} |")
+        print(lines[-1], flush=True)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "policy_fit.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""`t2s reproduce`: the whole pipeline in one command, each stage resuming what is done.
+
+suite → demos (``t2s demos generate``) → features (``t2s features build``) → lifelong run
+(``t2s run``, resumed if the run directory exists) → report (``t2s report``). Every stage
+reads the previous stage's files and skips finished work, so rerunning the same command
+after a crash or a kill continues where it stopped.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from t2s.cli.run import algo_options, print_summary, progress_events, task_order
+from t2s.cli.train import parse_overrides
+
+console = Console()
+
+
+def reproduce(
+    suite: str = typer.Option("libero_goal", "--suite", "-s", help="libero_object, libero_goal, libero_spatial."),
+    algo: str = typer.Option("t2s", "--algo", "-a", help="t2s, sequential, er, ewc, packnet, multitask."),
+    tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids (default: all)."),
+    profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
+    seed: int = typer.Option(0, "--seed", help="Run seed (demos use --data-seed)."),
+    demos_per_task: int = typer.Option(50, "--demos-per-task", "-n", help="Demos generated per task."),
+    data_seed: int = typer.Option(0, "--data-seed", help="Seed of the generated demos."),
+    image_size: int = typer.Option(128, "--image-size", help="Camera images are N×N (LIBERO: 128)."),
+    workers: int = typer.Option(2, "--workers", "-w", help="Processes for generation."),
+    data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>)."),
+    out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: runs/<suite>_<algo>_<profile>_s<seed>)."),
+    overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+) -> None:
+    """Demos → features → lifelong run → report, for one suite and algorithm."""
+    from t2s.cli.features import print_table
+    from t2s.data.features import build_features, open_features
+    from t2s.data.generate import DatasetSpec, GenerateRequest, generate
+    from t2s.envs.suites import check_suite
+    from t2s.lifelong.config import profile as get_profile
+    from t2s.lifelong.results import RESULTS_FILE
+    from t2s.lifelong.runner import RunRequest, resume_run, start_run
+    from t2s.report import write_report
+
+    check_suite(suite)
+    order = task_order(suite, tasks, "default", 0)
+    data = data or Path("data/demos") / suite
+    out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
+    config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
+    console.rule(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}")
+    generate(GenerateRequest(suite, order, demos_per_task, data, DatasetSpec(image_size=image_size, seed=data_seed), workers=workers))
+    console.rule("2/4 features")
+    print_table([open_features(p) for p, _ in build_features(data)], "")
+    console.rule(f"3/4 {algo} run in {out}")
+    if (out / RESULTS_FILE).exists():
+        results = resume_run(out, progress_events())
+    else:
+        request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False))
+        results = start_run(request, progress_events())
+    print_summary(results, out)
+    console.rule("4/4 report")
+    path = write_report([out], out / "report")
+    console.print(f"[bold]report: {path}[/]")
