@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +102,11 @@ def test_unknown_override_is_refused():
 
 @pytest.mark.slow
 def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos: Path, tmp_path: Path):
-    run = tmp_path / "run"
+    run, data = tmp_path / "run", tmp_path / "demos"
+    data.mkdir()
+    for file in small_demos.glob("*_demo.hdf5"):  # a copy without the features other tests built
+        shutil.copy(file, data)
+    small_demos = data
     missing = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                   "--out", str(run), "--profile", "smoke")
     assert missing.returncode == 2 and "t2s features build" in missing.stderr
