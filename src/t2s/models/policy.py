@@ -69,7 +69,7 @@ class PolicyConfig:
     ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
     ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax: a
     fully tokenized policy with softmax pools did not learn at all (its pools start near
-    uniform attention, so every map is near constant; benchmarks/results/normalisation.md).
+    uniform attention, so every map is near constant; benchmarks/results/policy_fit.md).
     ``seed`` fixes the initial values (and the pools' fixed language projections).
     """
 
