@@ -80,8 +80,9 @@ def test_batched_acting_equals_acting_on_each_rollout_alone():
 
 
 def test_training_lowers_the_loss_and_the_same_seed_gives_the_same_policy(features):
+    """Input noise included: it is drawn from torch's seeded generator."""
     data = WindowDataset({0: features}, HISTORY, CHUNK)
-    config = profile("smoke").train
+    config = profile("smoke").with_overrides(train={"feature_noise": 0.1, "proprio_noise": 0.2}).train
     runs = []
     for _ in range(2):
         torch.manual_seed(0)
