@@ -155,7 +155,7 @@ def build_features(
         with DemoFile(file) as demos:
             if vision is None or vision.image_size != demos.image_size[0]:
                 vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
-            target = cache_dir / f"{file.stem.removesuffix('_demo')}-{_key(file, vision, language)}"
+            target = cache_path(cache_dir, file, vision.identity, language.identity)
             if target.is_dir():
                 done.append((target, False))
                 continue
@@ -165,8 +165,10 @@ def build_features(
     return done
 
 
-def _key(file: Path, vision, language) -> str:
-    return cache_key(file_sha256(file), vision.identity, language.identity)
+def cache_path(cache_dir: Path, file: Path, vision_identity: str, language_identity: str) -> Path:
+    """Where the cache of ``file``'s current bytes and these encoders lives (built or not)."""
+    key = cache_key(file_sha256(file), vision_identity, language_identity)
+    return cache_dir / f"{file.stem.removesuffix('_demo')}-{key}"
 
 
 def _build_one(demos: DemoFile, target: Path, vision, language, batch_size: int, tick: Callable) -> None:
@@ -252,8 +254,7 @@ def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = 
     for file in find_demo_files(data):
         with DemoFile(file) as demos:
             image_size = demos.image_size[0]
-        key = cache_key(file_sha256(file), *_identities(vision_form, image_size))
-        target = cache_dir / f"{file.stem.removesuffix('_demo')}-{key}"
+        target = cache_path(cache_dir, file, *_identities(vision_form, image_size))
         if not (target / "meta.json").is_file():
             raise T2SError(
                 f"{file}: no feature cache for this file's current contents and the {vision_form} "

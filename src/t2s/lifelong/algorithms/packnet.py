@@ -33,7 +33,7 @@ class PackNet(Algorithm):
 
     def start_task(self, k: int, features) -> None:
         self.current = k
-        for n, owner in self.owner.items():
+        for owner in self.owner.values():
             owner[owner == -1] = k
         for n, p in self.policy.named_parameters():
             if n not in self.packed:
