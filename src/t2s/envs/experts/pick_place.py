@@ -22,6 +22,8 @@ RIM_INSET = 0.012  # rim grasp: fingers straddle the wall this far inside the ou
 RIM_DEPTH = 0.02  # ... and this far below the rim
 FINGER_REACH = 0.035  # how far below an object's top an across grasp may hold it
 FINGERTIP_CLEARANCE = 0.012  # grip site above the support: fingertips must not scrape it
+HAND_CLEARANCE = 0.03  # the hand passes this far above neighbours while carrying
+SWEEP_CELL = 0.01  # grid (m) the hand's underside is swept on along the carry path
 GRASP_RETRIES = 2  # re-grasps when the object did not come up
 PICK_ATTEMPTS = 2  # whole picks when the object slipped out while carried
 
@@ -234,6 +236,45 @@ def _path_top(scene: Scene, obj: str, start: np.ndarray, end: np.ndarray) -> flo
     return float(points[near, 2].max()) if near.any() else -np.inf
 
 
+def _hand_underside(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """The hand's lowest point per SWEEP_CELL cell, relative to the grip site.
+
+    Returns the grid's origin cell and the heights (+inf where the hand is not), grown by
+    one cell each way as a margin for the servo's wobble along the path.
+    """
+    rel = scene.gripper_points(SWEEP_CELL) - scene.grip_pos()
+    cells = np.floor(rel[:, :2] / SWEEP_CELL).astype(int)
+    origin = cells.min(axis=0) - 1
+    idx = cells - origin
+    low = np.full(tuple(idx.max(axis=0) + 2), np.inf)  # an empty border for the growth
+    np.minimum.at(low, (idx[:, 0], idx[:, 1]), rel[:, 2])
+    grown = low.copy()
+    for shift in ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)):
+        grown = np.minimum(grown, np.roll(low, shift, axis=(0, 1)))
+    return origin, grown
+
+
+def _hand_floor(scene: Scene, obj: str, start: np.ndarray, end: np.ndarray) -> float:
+    """Lowest grip-site height at which the hand clears every neighbour on the carry path.
+
+    The Panda hand is ~20 cm long along its closing axis and its palm is only ~6 cm above
+    the grip site, so holding a bowl by its rim it overhangs neighbours the object's own
+    corridor (:func:`_path_top`) never sees: a cabinet beside the plate caught the palm and
+    the arm jammed against it. The hand's underside, in the orientation it carries in, is
+    swept along the straight line from ``start`` to ``end`` (grip-site xy).
+    """
+    origin, under = _hand_underside(scene)
+    points = _neighbour_points(scene, obj)
+    steps = int(np.ceil(np.linalg.norm(end - start) / SWEEP_CELL)) + 1
+    need = -np.inf
+    for t in np.linspace(0.0, 1.0, steps):
+        idx = np.floor((points[:, :2] - (start + t * (end - start))) / SWEEP_CELL).astype(int) - origin
+        inside = np.all((idx >= 0) & (idx < under.shape), axis=1)
+        if inside.any():
+            need = max(need, float(np.max(points[inside, 2] - under[idx[inside, 0], idx[inside, 1]])))
+    return need + HAND_CLEARANCE
+
+
 def held(scene: Scene, obj: str) -> bool:
     return scene.gripper_touches(obj)
 
@@ -243,9 +284,11 @@ def carry_and_place(scene: Scene, servo: Servo, goal: PickPlaceGoal, drop: Drop)
 
     Returns False if the object slipped out of the hand on the way (the caller re-grasps).
     """
-    held_below = scene.grip_pos()[2] - scene.footprint(goal.obj).bottom
-    top = max(drop.clear, _path_top(scene, goal.obj, scene.body_pos(goal.obj)[:2], drop.xy(scene)))
-    carry_z = max(top + LIFT_CLEARANCE + held_below, scene.grip_pos()[2])
+    grip, body = scene.grip_pos(), scene.body_pos(goal.obj)
+    held_below = grip[2] - scene.footprint(goal.obj).bottom
+    top = max(drop.clear, _path_top(scene, goal.obj, body[:2], drop.xy(scene)))
+    hand = _hand_floor(scene, goal.obj, grip[:2], drop.xy(scene) + grip[:2] - body[:2])
+    carry_z = max(top + LIFT_CLEARANCE + held_below, hand, grip[2])
     yield from P.move_to(servo, np.array([*scene.grip_pos()[:2], carry_z]), tol=0.02, max_steps=60)
     offset = scene.grip_pos()[:2] - scene.body_pos(goal.obj)[:2]  # how the hand holds it
 

@@ -128,24 +128,32 @@ class Scene:
         return float(q[0] - q[1])
 
     # -- geometry -------------------------------------------------------------------
+    def _descendants(self, root: int) -> np.ndarray:
+        """Ids of body ``root`` and all bodies below it."""
+        parents = self.sim.model.body_parentid
+        members = {root}
+        for b in range(self.sim.model.nbody):  # bodies are listed parents first
+            if parents[b] in members:
+                members.add(b)
+        return np.array(sorted(members))
+
     @cached_property
     def _bodies_below(self) -> dict[int, np.ndarray]:
         """Body id -> ids of itself and all descendant bodies (fixed at build time)."""
-        parents = self.sim.model.body_parentid
-        out: dict[int, np.ndarray] = {}
-        for root in self.raw.obj_body_id.values():
-            members = {root}
-            for b in range(self.sim.model.nbody):  # bodies are listed parents first
-                if parents[b] in members:
-                    members.add(b)
-            out[root] = np.array(sorted(members))
-        return out
+        return {root: self._descendants(root) for root in self.raw.obj_body_id.values()}
 
-    def _collision_geoms(self, name: str) -> np.ndarray:
+    @cached_property
+    def _gripper_geoms(self) -> np.ndarray:
+        root = self.sim.model.body_name2id(self.raw.robots[0].gripper.root_body)
+        return self._solid_geoms(self._descendants(root))
+
+    def _solid_geoms(self, bodies: np.ndarray) -> np.ndarray:
         m = self.sim.model
-        bodies = self._bodies_below[self._check_body(name)]
         solid = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
         return np.flatnonzero(np.isin(m.geom_bodyid, bodies) & solid)
+
+    def _collision_geoms(self, name: str) -> np.ndarray:
+        return self._solid_geoms(self._bodies_below[self._check_body(name)])
 
     def collision_points(self, name: str, spacing: float | None = None) -> np.ndarray:
         """World-frame point cloud of an object's collision geoms, (N, 3).
@@ -153,20 +161,36 @@ class Scene:
         Meshes give their vertices, boxes their corners, or with ``spacing`` a grid filling
         them (so a thin drawer wall between two corners still counts as occupied).
         """
+        clouds = self._geom_points(self._collision_geoms(name), spacing)
+        if not clouds:
+            raise T2SError(f"object {name!r} has no collision geometry to measure")
+        return np.concatenate(clouds)
+
+    def gripper_points(self, spacing: float) -> np.ndarray:
+        """World-frame grid through the gripper's collision geoms (palm and fingers), (N, 3).
+
+        Meshes are filled as their bounding boxes: the palm's collision mesh has vertices
+        only at its edges, and the cells between them are just as solid.
+        """
+        return np.concatenate(self._geom_points(self._gripper_geoms, spacing, fill_meshes=True))
+
+    def _geom_points(self, geoms: np.ndarray, spacing: float | None,
+                     fill_meshes: bool = False) -> list[np.ndarray]:
         m, d = self.sim.model, self.sim.data
         clouds = []
-        for g in self._collision_geoms(name):
+        for g in geoms:
             if m.geom_type[g] == _MESH:
                 mid = m.geom_dataid[g]
                 start, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
                 local = m.mesh_vert[start : start + n]
+                if fill_meshes:
+                    lo, hi = local.min(axis=0), local.max(axis=0)
+                    local = (lo + hi) / 2 + _box_grid((hi - lo) / 2, spacing)
             else:  # boxes, and the bounding box of other primitives
                 half = m.geom_size[g] if m.geom_type[g] == _BOX else np.full(3, m.geom_rbound[g])
                 local = _box_grid(half, spacing)
             clouds.append(local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
-        if not clouds:
-            raise T2SError(f"object {name!r} has no collision geometry to measure")
-        return np.concatenate(clouds)
+        return clouds
 
     def footprint(self, name: str, step_deg: float = 2.0) -> Footprint:
         """The narrowest horizontal direction of an object and its box, from its geoms."""
