@@ -11,7 +11,7 @@ from t2s.envs.experts import make_expert, rollout_expert, sample_placement, sett
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.pick_place import pick_place_goal
 from t2s.envs.experts.scene import Scene
-from t2s.envs.libero_env import make_env
+from t2s.envs.libero_env import EnvConfig, make_env
 
 PICK_PLACE_CASES = [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8)]
 
@@ -29,6 +29,30 @@ def test_pick_place_expert_succeeds(suite: str, task_id: int) -> None:
             np.testing.assert_array_equal(ep.states[0], ep.init_state)
             assert {k: v.shape[1] for k, v in ep.proprio.items()} == {
                 "joint_states": 7, "gripper_states": 2, "ee_pos": 3, "ee_quat": 4}
+
+
+def test_carry_clears_the_hand() -> None:
+    """The palm overhangs a rim-held bowl by ~6 cm: a carry beside the cabinet goes above it.
+
+    With the arm noise this placement (libero_goal 8, bench seed 0) was grasped on the
+    cabinet's side, and the palm jammed on the cabinet's top mid-carry.
+    """
+    from t2s.envs.experts.pick_place import _hand_floor
+
+    with make_env("libero_goal", 8, cameras=False) as env:
+        sample_placement(env, 2018133313)
+        scene = Scene(env)
+        cabinet_top = scene.footprint("wooden_cabinet_1").top
+        bowl, plate = scene.body_pos("akita_black_bowl_1")[:2], scene.body_pos("plate_1")[:2]
+
+        def floor(side: float) -> float:  # hand held by the rim on that side of the bowl
+            rim = np.array([0.0, side * 0.05])
+            return _hand_floor(scene, "akita_black_bowl_1", bowl + rim, plate + rim)
+
+        assert floor(-1.0) > cabinet_top - 0.05  # cabinet side: above the cabinet
+        assert floor(+1.0) < cabinet_top - 0.1  # the other side: only the plate's height
+        ep = rollout_expert(env, seed=2018133313, max_steps=400)
+        assert ep.success, ep.failure_reason
 
 
 def test_rollout_is_deterministic_and_settled() -> None:
@@ -84,6 +108,7 @@ def test_bench_json_schema(cli, tmp_path) -> None:
     assert res.returncode == 0, res.stderr
     report = json.loads(out.read_text())
     assert report["suite"] == "libero_object" and report["seed"] == 5
+    assert report["robot_init_noise"] == EnvConfig.robot_init_noise  # the env's default
     (task,) = report["tasks"]
     assert task["task_id"] == 1 and task["episodes"] == 1
     assert task["language"] == "pick up the cream cheese and place it in the basket"

@@ -10,7 +10,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from t2s.envs.experts import DEFAULT_MAX_STEPS, rollout_expert
-from t2s.envs.libero_env import make_env
+from t2s.envs.libero_env import EnvConfig, make_env
 from t2s.envs.suites import get_task
 from t2s.provenance import versions
 
@@ -37,10 +37,12 @@ class TaskResult:
 
 
 def bench_task(suite: str, task_id: int, episodes: int, seed: int, *, cameras: bool,
-               max_steps: int, progress: Progress | None = None, bar=None) -> TaskResult:
+               max_steps: int, robot_init_noise: float = EnvConfig.robot_init_noise,
+               progress: Progress | None = None, bar=None) -> TaskResult:
     result = TaskResult(task_id=task_id, language=get_task(suite, task_id).language)
     lengths = []
-    with make_env(suite, task_id, cameras=cameras, seed=seed) as env:
+    with make_env(suite, task_id, cameras=cameras, seed=seed,
+                  robot_init_noise=robot_init_noise) as env:
         for e in range(episodes):
             ep_seed = episode_seed(seed, task_id, e)
             ep = rollout_expert(env, ep_seed, max_steps=max_steps)
@@ -59,10 +61,16 @@ def bench_task(suite: str, task_id: int, episodes: int, seed: int, *, cameras: b
 
 def run_bench(suite: str, task_ids: list[int], episodes: int, seed: int, *,
               cameras: bool = False, max_steps: int = DEFAULT_MAX_STEPS,
+              robot_init_noise: float = EnvConfig.robot_init_noise,
               json_path: Path | None = None) -> dict:
-    """Roll every task's expert ``episodes`` times; the report is rewritten after each task."""
+    """Roll every task's expert ``episodes`` times; the report is rewritten after each task.
+
+    The report records the arm's start noise (std, rad, of robosuite's joint noise at each
+    reset) with the stack: success rates measured from one exact start pose and from noisy
+    ones are not the same table.
+    """
     report = {"suite": suite, "seed": seed, "cameras": cameras, "max_steps": max_steps,
-              "stack": versions(), "tasks": []}
+              "robot_init_noise": robot_init_noise, "stack": versions(), "tasks": []}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeRemainingColumn())
     with Progress(*columns) as progress:
@@ -70,7 +78,8 @@ def run_bench(suite: str, task_ids: list[int], episodes: int, seed: int, *,
         for task_id in task_ids:
             progress.update(bar, description=f"{suite} task {task_id}")
             result = bench_task(suite, task_id, episodes, seed, cameras=cameras,
-                                max_steps=max_steps, progress=progress, bar=bar)
+                                max_steps=max_steps, robot_init_noise=robot_init_noise,
+                                progress=progress, bar=bar)
             report["tasks"].append(asdict(result))
             progress.console.print(
                 f"{suite} task {task_id}: {result.successes}/{result.episodes} successes, "
