@@ -31,7 +31,7 @@ import onnxruntime
 import torch
 
 from t2s.models.encoders import LanguageEncoder, VisionEncoder
-from t2s.models.encoders._common import torch_threads
+from t2s.threads import torch_threads
 from t2s.models.encoders.vision import _FeatureMap
 
 RESULTS = Path(__file__).resolve().parent / "results"

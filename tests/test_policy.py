@@ -12,7 +12,7 @@ from torch import Tensor
 
 from t2s import T2SError
 from t2s.models import History, LinearPolicy, PolicyConfig, T2SPolicy, pattention_layers
-from t2s.models.policy import Policy
+from t2s.models.policy import Policy, make_policy
 from t2s.models.transformer import MLP, Linear
 
 EMBED = 384
@@ -211,6 +211,15 @@ def test_the_linear_twin_saves_and_loads(tmp_path):
     loaded = LinearPolicy.load(twin.save(tmp_path / "twin.pt"))
     probe = twin.dummy_batch(2, 4)
     assert torch.equal(outputs(twin, probe, 0)["actions"], outputs(loaded, probe, 0)["actions"])
+
+
+def test_policy_load_builds_the_kind_the_file_holds(tmp_path):
+    for architecture, kind in (("t2s", T2SPolicy), ("linear", LinearPolicy)):
+        saved = make_policy(architecture, config(), num_tasks=1)
+        loaded = Policy.load(saved.save(tmp_path / f"{architecture}.pt"))
+        assert type(loaded) is kind and loaded.config == saved.config
+    with pytest.raises(T2SError, match="unknown policy architecture 'mlp'"):
+        make_policy("mlp", config(), num_tasks=1)
 
 
 # ------------------------------------------------------------------ causality

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -17,7 +18,8 @@ from t2s.data.dataset import WindowDataset
 from t2s.data.features import build_features, open_features
 from t2s.lifelong.config import profile
 from t2s.lifelong.trainer import train_task
-from t2s.models import PolicyConfig, T2SPolicy
+from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
+from t2s.models.policy import Policy
 
 HISTORY, CHUNK = 4, 3
 
@@ -129,3 +131,25 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     assert [r["episode"] for r in report["results"]] == [0, 1] and report["episodes"] == 2
     assert all(r["steps"] <= report["max_steps"] for r in report["results"])
     assert len({r["seed"] for r in report["results"]}) == 2
+
+
+@pytest.mark.slow
+def test_the_linear_twin_trains_and_evaluates_through_the_same_commands(cli, small_demos: Path, tmp_path: Path):
+    run = tmp_path / "twin"
+    assert cli("features", "build", "--data", str(small_demos)).returncode == 0
+    args = ("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
+            "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
+    unknown = cli(*args, "--policy", "mlp")
+    assert unknown.returncode == 2 and "unknown policy architecture" in unknown.stderr
+    assert cli(*args, "--policy", "linear").returncode == 0
+    assert json.loads((run / "run.json").read_text())["architecture"] == "linear"
+    assert type(Policy.load(run / "policy.pt")) is LinearPolicy
+    evaluated = cli("eval", str(run), "--episodes", "1", "--workers", "1", "--video", str(tmp_path / "videos"))
+    assert evaluated.returncode == 0, evaluated.stderr
+    (episode,) = json.loads((run / "eval.json").read_text())["results"]
+    (video,) = (tmp_path / "videos").iterdir()
+    assert video.name == f"ep000-{'success' if episode['success'] else 'fail'}.mp4"
+    capture, frames = cv2.VideoCapture(str(video)), 0
+    while capture.read()[0]:
+        frames += 1
+    assert frames == episode["steps"] + 1  # the reset's observation, then one per step

@@ -1,4 +1,4 @@
-"""Helpers shared by the frozen encoders."""
+"""Intra-op thread control for torch, shared by the encoders, training and evaluation."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ def torch_threads(threads: int | None) -> Iterator[None]:
 
     On a small shared machine fewer threads than cores can be much faster: a descheduled
     worker stalls every parallel op (2 threads were ~10× slower than 1 for MiniLM at load 13
-    on 2 cores). Torch's setting is process-wide, hence the restore.
+    on 2 cores; acting in an evaluation with busy env workers went from 23 ms to 1.6 s).
+    Torch's setting is process-wide, hence the restore.
     """
     before = torch.get_num_threads()
     if threads is not None:

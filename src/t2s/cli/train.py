@@ -40,8 +40,9 @@ def train(
     seed: int = typer.Option(0, "--seed", help="Seeds initial values, batch order and evaluation."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a policy already in --out."),
+    architecture: str = typer.Option("t2s", "--policy", help="t2s, or linear: the baselines' nn.Linear twin."),
 ) -> None:
-    """Train one task's T2S policy by behaviour cloning on cached features."""
+    """Train one task's policy by behaviour cloning on cached features."""
     from tqdm import tqdm
 
     from t2s.envs.suites import check_suite
@@ -56,7 +57,7 @@ def train(
         bar.set_postfix(loss=f"{stats.loss:.3f}")
         bar.update(1)
 
-    run = train_single(suite, task, data, out, config, overwrite, progress)
+    run = train_single(suite, task, data, out, config, overwrite, progress, architecture)
     bar.close()
     console.print(
         f"trained {run['demos']} demos ({run['windows']} windows) for {config.train.epochs} epochs in "
@@ -72,6 +73,7 @@ def evaluate(
     seed: int = typer.Option(None, "--seed", help="Evaluation seed (default: the run's)."),
     render_profile: str = typer.Option(None, "--render-profile", help="Must match the demos' (default: theirs)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing eval.json."),
+    video: Path = typer.Option(None, "--video", help="Folder for one MP4 per episode (both cameras)."),
 ) -> None:
     """Roll the run's policy from the suite's evaluation init states and report the success rate."""
     from tqdm import tqdm
@@ -90,11 +92,12 @@ def evaluate(
         bar.set_postfix(success=f"{sum(wins)}/{len(wins)}")
         bar.update(1)
 
-    report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode)
+    report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode, video)
     bar.close()
     failures = [f"{r['episode']}: {r['failure']}" for r in report["results"] if not r["success"]]
     console.print(
         f"{report['suite']} task {report['task_id']}: {report['successes']}/{report['episodes']} "
         f"({report['success_rate']:.0%}) in {report['eval_seconds']:.0f} s; written to {run / 'eval.json'}"
         + (f"\nfailed episodes: {', '.join(failures)}" if failures else "")
+        + (f"\nvideos in {video}" if video is not None else "")
     )

@@ -27,6 +27,7 @@ import numpy as np
 from t2s import T2SError
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
+from t2s.threads import torch_threads
 
 SETTLE_STEPS = 5
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
@@ -110,22 +111,26 @@ class _Worker:
         self.process = ctx.Process(target=_worker, args=(self.spec, child), daemon=True)
         self.process.start()
         child.close()
-        kind, payload = self._receive()
+        kind, payload = self.receive()
         if kind != "ready":
             raise T2SError(f"the evaluation env for {self.spec} did not start (run `t2s envs check`):\n{payload}")
 
-    def _receive(self) -> tuple[str, Any]:
+    def receive(self) -> tuple[str, Any]:
         try:
             return self.conn.recv()
         except (EOFError, OSError):
             return "error", f"worker process died (exit code {self.process.exitcode})"
 
-    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
+    def send(self, kind: str, payload: Any) -> None:
+        """Hand the worker a request; a dead worker's answer is then ``receive``'s error."""
         try:
             self.conn.send((kind, payload))
         except (BrokenPipeError, OSError):
-            return "error", f"worker process died (exit code {self.process.exitcode})"
-        return self._receive()
+            pass  # the pipe is closed: receive() reports the death
+
+    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
+        self.send(kind, payload)
+        return self.receive()
 
     def restart(self) -> None:
         self.close()
@@ -176,8 +181,12 @@ class EnvPool:
         max_steps: int,
         seed: int,
         on_episode: Callable[[EpisodeResult], None] | None = None,
+        on_frame: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     ) -> list[EpisodeResult]:
-        """Run ``episodes`` (init state indices), one live episode per worker, until all end."""
+        """Run ``episodes`` (init state indices), one live episode per worker, until all end.
+
+        ``on_frame(episode, obs)`` sees every observation the policy acts on (for videos).
+        """
         queue = list(episodes)[::-1]
         live: dict[int, dict[str, Any]] = {}  # worker slot -> episode, seed, steps, obs
         results: list[EpisodeResult] = []
@@ -189,6 +198,11 @@ class EnvPool:
             if on_episode:
                 on_episode(result)
 
+        def observe(slot: int, obs: dict[str, np.ndarray]) -> None:
+            live[slot]["obs"] = obs
+            if on_frame:
+                on_frame(live[slot]["episode"], obs)
+
         def start(slot: int) -> None:
             while queue:
                 episode = queue.pop()
@@ -196,7 +210,7 @@ class EnvPool:
                 live[slot] = {"episode": episode, "seed": s, "steps": 0}
                 kind, payload = self.workers[slot].call("reset", (init_states[episode], s))
                 if kind == "obs":
-                    live[slot]["obs"] = payload[0]
+                    observe(slot, payload[0])
                     policy.start(slot)
                     return
                 finish(slot, False, f"reset failed: {payload}")
@@ -207,8 +221,10 @@ class EnvPool:
         while live:
             slots = sorted(live)
             actions = policy.act(slots, [live[s]["obs"] for s in slots])
-            for slot, action in zip(slots, actions):
-                kind, payload = self.workers[slot].call("step", action)
+            for slot, action in zip(slots, actions):  # every env steps at once, then we collect
+                self.workers[slot].send("step", action)
+            for slot in slots:
+                kind, payload = self.workers[slot].receive()
                 live[slot]["steps"] += 1
                 if kind == "error":
                     finish(slot, False, payload)
@@ -216,7 +232,7 @@ class EnvPool:
                     start(slot)
                     continue
                 obs, success = payload
-                live[slot]["obs"] = obs
+                observe(slot, obs)
                 if success or live[slot]["steps"] >= max_steps:
                     finish(slot, success, "" if success else "timeout")
                     start(slot)
@@ -228,12 +244,13 @@ class PolicyActor:
 
     ``binary_gripper``: send the gripper command's sign, as the demonstrations do (DESIGN
     §9); an ensembled or regressed command near 0 would leave the gripper half shut.
+    ``threads``: torch's intra-op threads while acting (``EvalConfig.threads``).
     """
 
     def __init__(self, policy, task: int, language: np.ndarray, vision, greedy: bool = False,
-                 binary_gripper: bool = True) -> None:
+                 binary_gripper: bool = True, threads: int | None = 1) -> None:
         self.policy, self.task, self.language, self.vision, self.greedy = policy, task, language, vision, greedy
-        self.binary_gripper = binary_gripper
+        self.binary_gripper, self.threads = binary_gripper, threads
         self.histories: dict[int, Any] = {}
 
     def start(self, slot: int) -> None:
@@ -247,7 +264,8 @@ class PolicyActor:
         for history, o, f in zip(histories, obs, features):
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
-        actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
+        with torch_threads(self.threads):
+            actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
         if self.binary_gripper:  # demos command the gripper fully open or closed; averaging blurs it
             actions[:, -1] = np.where(actions[:, -1] >= 0, 1.0, -1.0)
         return actions

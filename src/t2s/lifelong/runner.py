@@ -206,7 +206,7 @@ class Evaluator:
 
         self.results, self.features, self.config = results, features, config
         size = features[0].meta["image_size"][0]
-        self.vision = VisionEncoder(form=config.policy.visual, image_size=size)
+        self.vision = VisionEncoder(form=config.policy.visual, image_size=size, threads=config.eval.threads)
         self.pool = None
 
     def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
@@ -218,7 +218,7 @@ class Evaluator:
         states = evaluation_init_states(self.results.suite, task_id)
         episodes = min(self.config.eval.episodes, len(states))
         actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language, self.vision,
-                            greedy=self.config.eval.greedy)
+                            greedy=self.config.eval.greedy, threads=self.config.eval.threads)
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
             torch.manual_seed(derived_seed(self.config.seed, after_task, epoch or 0, task))

@@ -8,7 +8,8 @@ A run directory holds everything one needs to trust and redo its numbers::
     RUN/eval.json    every evaluation episode (init state, seed, success, steps, failure)
 
 The policy is a T2S policy planned for one task (its pools hold that task's tokens only),
-so what it learns here is exactly what the first task of a lifelong run learns.
+so what it learns here is exactly what the first task of a lifelong run learns; or, with
+``architecture="linear"``, the baselines' ``nn.Linear`` twin of the same sizes.
 """
 
 from __future__ import annotations
@@ -45,18 +46,20 @@ def find_task_features(data: Path, suite: str, task_id: int, vision_form: str) -
 def train_single(
     suite: str, task_id: int, data: Path, out: Path, config: RunConfig,
     overwrite: bool = False, progress: Callable[[EpochStats], None] | None = None,
+    architecture: str = "t2s",
 ) -> dict[str, Any]:
-    """Train a one-task T2S policy on ``data``'s features of (suite, task); returns run.json."""
-    from t2s.models.policy import T2SPolicy
+    """Train a one-task policy on ``data``'s features of (suite, task); returns run.json."""
+    from t2s.models.policy import T2SPolicy, make_policy
 
     out = Path(out)
     if (out / POLICY_FILE).exists() and not overwrite:
         raise T2SError(f"{out} already holds a trained policy; pick another --out or pass --overwrite")
     features = find_task_features(data, suite, task_id, config.policy.visual)
     torch.manual_seed(config.seed)
-    policy = T2SPolicy(config.policy, num_tasks=1)
+    policy = make_policy(architecture, config.policy, num_tasks=1)
     policy.fit_proprio_normalisation(features.proprio)
-    policy.add_task(0, features.language)
+    if isinstance(policy, T2SPolicy):
+        policy.add_task(0, features.language)
     dataset = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
     start = time.perf_counter()
     history = train_task(policy, 0, dataset, config.train, np.random.default_rng(config.seed), progress=progress)
@@ -65,6 +68,7 @@ def train_single(
         "suite": suite,
         "task_id": task_id,
         "instruction": features.instruction,
+        "architecture": architecture,
         "data": str(Path(data).resolve()),
         "features": {"path": str(features.path), "key": features.meta["key"],
                      "source_sha256": features.meta["source_sha256"]},
@@ -95,13 +99,17 @@ def read_run(run_dir: Path) -> dict[str, Any]:
 
 def evaluate_single(
     run_dir: Path, episodes: int | None = None, workers: int | None = None, seed: int | None = None,
-    overwrite: bool = False, on_episode: Callable | None = None,
+    overwrite: bool = False, on_episode: Callable | None = None, video: Path | None = None,
 ) -> dict[str, Any]:
-    """Roll the run's policy from the suite's evaluation init states 0..episodes-1."""
-    from t2s.envs.rollout import EnvPool, EnvSpec, PolicyActor
+    """Roll the run's policy from the suite's evaluation init states 0..episodes-1.
+
+    ``video``: a folder for one MP4 per episode (``t2s.envs.video``).
+    """
+    from t2s.envs.rollout import EnvPool, EnvSpec, EpisodeResult, PolicyActor
     from t2s.envs.suites import evaluation_init_states
+    from t2s.envs.video import VideoRecorder
     from t2s.models.encoders import VisionEncoder
-    from t2s.models.policy import T2SPolicy
+    from t2s.models.policy import Policy
 
     run_dir = Path(run_dir)
     run = read_run(run_dir)
@@ -113,15 +121,24 @@ def evaluate_single(
     init_states = evaluation_init_states(run["suite"], run["task_id"])
     if not 1 <= episodes <= len(init_states):
         raise T2SError(f"--episodes must lie in 1..{len(init_states)} (the suite's evaluation init states)")
-    policy = T2SPolicy.load(run_dir / POLICY_FILE)
+    policy = Policy.load(run_dir / POLICY_FILE)
     language = np.load(Path(run["features"]["path"]) / "language.npy")
-    vision = VisionEncoder(form=config.policy.visual, image_size=run["image_size"])
+    vision = VisionEncoder(form=config.policy.visual, image_size=run["image_size"], threads=config.eval.threads)
     torch.manual_seed(seed)
-    actor = PolicyActor(policy, 0, language, vision, greedy=config.eval.greedy)
+    actor = PolicyActor(policy, 0, language, vision, greedy=config.eval.greedy, threads=config.eval.threads)
     spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"])
     start = time.perf_counter()
+    recorder = VideoRecorder(video) if video is not None else None
+
+    def episode_done(result: EpisodeResult) -> None:
+        if recorder is not None:
+            recorder.finish(result)
+        if on_episode is not None:
+            on_episode(result)
+
     with EnvPool(spec, workers or config.eval.workers) as pool:
-        results = pool.evaluate(actor, init_states, range(episodes), config.eval.max_steps, seed, on_episode)
+        results = pool.evaluate(actor, init_states, range(episodes), config.eval.max_steps, seed, episode_done,
+                                recorder.frame if recorder is not None else None)
     successes = sum(r.success for r in results)
     report = {
         "suite": run["suite"], "task_id": run["task_id"], "episodes": episodes, "successes": successes,

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from t2s.data.dataset import WindowDataset
 from t2s.lifelong.config import TrainConfig
-from t2s.models.encoders._common import torch_threads
+from t2s.threads import torch_threads
 
 
 @dataclass

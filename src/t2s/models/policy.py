@@ -313,9 +313,14 @@ class Policy(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> Self:
-        """The policy saved at ``path``, built with the configuration stored in it."""
+        """The policy saved at ``path``, built with the configuration stored in it.
+
+        ``Policy.load`` builds whichever kind the file holds; a subclass refuses another kind.
+        """
         state = _read_checkpoint(path)
         extra = state["_extra_state"]
+        if cls is Policy and extra["kind"] in POLICY_KINDS:
+            cls = POLICY_KINDS[extra["kind"]]
         if extra["kind"] != cls.__name__:
             raise T2SError(f"{path} holds a {extra['kind']}, not a {cls.__name__}; load it with {extra['kind']}.load")
         names = {f.name for f in fields(PolicyConfig)}
@@ -397,6 +402,17 @@ class LinearPolicy(Policy):
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Everything: a plain network has no task-specific part."""
         return list(self.parameters())
+
+
+POLICY_KINDS: dict[str, type[Policy]] = {"T2SPolicy": T2SPolicy, "LinearPolicy": LinearPolicy}
+
+
+def make_policy(architecture: str, config: PolicyConfig, num_tasks: int) -> Policy:
+    """``t2s``: the tokenized policy; ``linear``: its ``nn.Linear`` twin (the baselines')."""
+    kinds = {"t2s": T2SPolicy, "linear": LinearPolicy}
+    if architecture not in kinds:
+        raise T2SError(f"unknown policy architecture {architecture!r}; choose one of: {', '.join(kinds)}")
+    return kinds[architecture](config, num_tasks=num_tasks)
 
 
 class History:

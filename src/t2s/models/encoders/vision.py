@@ -28,7 +28,7 @@ import torch
 
 from t2s import T2SError
 from t2s.files import atomic_path, cache_root, file_sha256
-from t2s.models.encoders._common import torch_threads
+from t2s.threads import torch_threads
 
 Form = Literal["map", "pooled"]
 Backend = Literal["auto", "torch", "onnxruntime"]
