@@ -252,7 +252,7 @@ def test_the_linear_twin_has_the_same_architecture_and_about_the_active_paramete
     policy.add_task(0, instructions(1, seed=8)[0])
     maps = {name for name, m in twin.named_modules() if isinstance(m, (Linear, MLP))}
     assert maps == set(pattention_layers(policy))
-    batch = policy.dummy_batch(2, 2)
+    batch = policy.dummy_batch(2, c.history)
     mine, theirs = outputs(policy, batch, 0), outputs(twin, batch, 0)
     assert {k: v.shape for k, v in mine.items()} == {k: v.shape for k, v in theirs.items()}
     active = sum(p.numel() for p in policy.trainable_parameters())  # one task, all its tokens fresh

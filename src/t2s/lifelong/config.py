@@ -94,12 +94,14 @@ def profile(name: str, seed: int = 0) -> RunConfig:
 PROFILES: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     # LIBERO's protocol with the paper's policy (LIBERO's sizes, MSE head).
     "paper": ("paper", {}, {}),
-    # 2 CPU cores: a smaller transformer learns a task in ~5 min at a 10x larger lr, with
-    # input noise (7/10 vs 6/10 without on libero_goal 8, benchmarks/results/single_task.md);
-    # the current task is evaluated after epoch 1 and at the end, 10 episodes per evaluation.
-    "laptop": ("laptop", {"epochs": 20, "lr": 1e-3, "lr_min": 1e-4, "batch_size": 64,
+    # 2 CPU cores: a smaller transformer with one step of history learns a task in ~6 min at
+    # a 10x larger lr with input noise; 60 epochs, not 20 (libero_object 0: 8/10 vs 5/10,
+    # benchmarks/results/single_task.md). The current task is evaluated after epoch 1 and at
+    # the end, 10 episodes of at most 400 steps per evaluation (the policy's successes take
+    # 120-250 steps; failures, which run to the cap, dominate the evaluation time).
+    "laptop": ("laptop", {"epochs": 60, "lr": 1e-3, "lr_min": 1e-4, "batch_size": 64,
                           "feature_noise": 0.1, "proprio_noise": 0.2},
-               {"episodes": 10, "every": 20}),
+               {"episodes": 10, "every": 60, "max_steps": 400}),
     # CI: seconds per task; numbers mean nothing, every code path runs.
     "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3}, {"episodes": 2, "max_steps": 20, "every": 1}),
 }

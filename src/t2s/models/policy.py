@@ -129,9 +129,11 @@ PROFILES: dict[str, dict[str, Any]] = {
     "libero": {},  # the defaults: LIBERO's sizes and GMM head, one action per step
     "paper": {"head": "mse"},  # the T2S paper: LIBERO's policy trained with mean squared error
     # CPU-sized; 8-step chunks with ensembling and MSE as DESIGN §9's best frozen-feature
-    # recipe (the GMM collapsed onto the expert's constant rotation dimensions here).
-    "laptop": dict(n_layers=2, n_heads=4, head_dim=32, attn_tokens=32, ffn_tokens=128,
-                   head_tokens=128, chunk=8, head="mse"),
+    # recipe (the GMM collapsed onto the expert's constant rotation dimensions here); wider
+    # maps and one step of history, trained long (TrainConfig laptop), beat a history of 10
+    # at equal CPU time (benchmarks/results/single_task.md).
+    "laptop": dict(d_model=128, n_layers=2, n_heads=4, head_dim=32, input_tokens=256, attn_tokens=64,
+                   ffn_tokens=256, head_tokens=512, history=1, chunk=8, head="mse"),
     "test": dict(d_model=16, n_layers=2, n_heads=2, head_dim=8, dropout=0.0, input_tokens=4, attn_tokens=4,
                  ffn_tokens=8, head_tokens=8, history=4, modes=3),
 }

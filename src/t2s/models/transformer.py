@@ -48,8 +48,13 @@ class MLP(nn.Module):
 
 
 def linear_factory(d_in: int, d_out: int, tokens: int, mlp: bool) -> nn.Module:
-    """The twin's layers: Linear, or an MLP with ``tokens`` hidden units."""
-    return MLP(d_in, d_out, tokens) if mlp else Linear(d_in, d_out)
+    """The twin's layers: Linear, or an MLP with ``tokens`` hidden units.
+
+    A Pattention with n tokens is a one-hidden-layer map of width n; where n exceeds the
+    output width a Linear would have far fewer parameters than the task's tokens, so the
+    twin takes the MLP there too and both policies keep about the same active parameters.
+    """
+    return MLP(d_in, d_out, tokens) if mlp or tokens > d_out else Linear(d_in, d_out)
 
 
 def layer_norm(x: Tensor) -> Tensor:
