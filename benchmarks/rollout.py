@@ -2,9 +2,9 @@
 
 - raw loop: one env in this process, the same two 128×128 cameras, a fixed action per
   step — what the simulator alone costs;
-- evaluation: ``EnvPool`` with W worker envs and a ``PolicyActor`` (laptop-profile T2S
-  policy, frozen EfficientNet-Lite0 on both cameras, batched over the live envs) in the
-  main process, the same step budget per env.
+- evaluation: ``EnvPool`` with W worker envs, each encoding its two cameras with the
+  frozen EfficientNet-Lite0, and a ``PolicyActor`` (laptop-profile T2S policy, batched
+  over the live envs) in the main process, the same step budget per env.
 
 Overhead = 1 − (evaluation steps/s with 1 worker) / (raw steps/s): what the policy,
 encoder and process plumbing add (target ≤ 15%). Variants alternate, --reps times; medians.
@@ -30,7 +30,6 @@ from t2s.envs.libero_env import make_env
 from t2s.envs.rollout import EnvPool, EnvSpec, PolicyActor
 from t2s.envs.suites import evaluation_init_states
 from t2s.models import PolicyConfig, T2SPolicy
-from t2s.models.encoders import VisionEncoder
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ACTION = np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
@@ -64,16 +63,15 @@ def main() -> None:
     policy = T2SPolicy(PolicyConfig.profile("laptop"), 1)
     language = F.normalize(torch.randn(384), dim=0)
     policy.add_task(0, language)
-    vision = VisionEncoder(form="pooled", threads=1)
     env = make_env(args.suite, args.task)
-    pools = {w: EnvPool(EnvSpec(args.suite, args.task), w) for w in (1, 2)}
+    pools = {w: EnvPool(EnvSpec(args.suite, args.task, vision="pooled"), w) for w in (1, 2)}
     rates: dict[str, list[float]] = {"raw env loop (1 process)": [], "evaluation, 1 worker": [],
                                      "evaluation, 2 workers": []}
     try:
         for _ in range(args.reps):
             rates["raw env loop (1 process)"].append(raw_steps_per_second(env, states[0], args.steps))
             for w, pool in pools.items():
-                actor = PolicyActor(policy, 0, language.numpy(), vision)
+                actor = PolicyActor(policy, 0, language.numpy())
                 rates[f"evaluation, {w} worker{'s' if w > 1 else ''}"].append(
                     pool_steps_per_second(pool, actor, states, args.steps))
             print({k: round(v[-1], 2) for k, v in rates.items()}, flush=True)
@@ -91,7 +89,10 @@ def main() -> None:
         f"--reps {args.reps} --steps {args.steps}`; medians over {args.reps} alternating reps.", "",
         "| variant | env steps/s (all envs) | vs raw loop |", "|---|---|---|",
         *[f"| {k} | {v:.2f} | {v / raw:.2f} |" for k, v in med.items()], "",
-        f"Policy + encoder + process overhead with 1 worker: {100 * (1 - med['evaluation, 1 worker'] / raw):.0f}%.",
+        f"Policy + encoder + process overhead with 1 worker: {100 * (1 - med['evaluation, 1 worker'] / raw):.0f}% "
+        "(acting waits for the step and the step for acting: nothing overlaps).",
+        f"2 workers: {med['evaluation, 2 workers'] / med['evaluation, 1 worker']:.2f}× one worker's steps/s "
+        "(each env encodes its own cameras; only the batched policy runs in the main process).",
     ]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "rollout.md").write_text("\n".join(lines) + "\n")

@@ -12,6 +12,7 @@ from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 from t2s.envs.libero_env import make_env
 from t2s.envs.rollout import SETTLE_ACTION, SETTLE_STEPS, EnvPool, EnvSpec, eval_seed
 from t2s.envs.suites import evaluation_init_states
+from t2s.models.encoders import VisionEncoder
 
 SPEC = EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE)
 
@@ -82,3 +83,15 @@ def test_a_dead_worker_fails_its_episode_and_evaluation_goes_on(pool):
     assert len(dead) == 1 and dead[0].episode == 0 and not dead[0].success
     assert all(r.failure == "timeout" and r.steps == 4 for r in results if r is not dead[0])
     assert pool.workers[0].process.is_alive(), "the dead worker was not restarted"
+
+
+def test_workers_send_the_features_of_the_images_they_send():
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    recorder = Recorder()
+    with EnvPool(EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE, vision="pooled"), workers=1) as pool:
+        pool.evaluate(recorder, states, [0], max_steps=2, seed=0)
+    obs = recorder.first[0]
+    vision = VisionEncoder(form="pooled", image_size=SMALL_SIZE, threads=1)
+    direct = vision.encode(np.stack([obs["agentview_rgb"], obs["eye_in_hand_rgb"]]))
+    assert obs["features"].shape == (2, *vision.output_shape)
+    np.testing.assert_allclose(obs["features"], direct, rtol=1e-3, atol=1e-3)  # fp16, as the cache

@@ -39,10 +39,18 @@ EVAL_SEED_OFFSET = 1_000_003
 
 @dataclass(frozen=True)
 class EnvSpec:
+    """What a worker builds. ``vision``: the feature form (``VisionEncoder``) the worker
+    encodes its two cameras into, next to the images; None sends images only.
+
+    Encoding in the workers runs it in parallel: in the main process it was the largest
+    part of each lockstep (4 images ≈ 30 ms against ≈ 6 ms for the policy on 2 envs).
+    """
+
     suite: str
     task_id: int
     image_size: int = 128
     render_profile: str = "fast"
+    vision: str | None = None
 
 
 @dataclass
@@ -76,6 +84,7 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
     try:
         env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
                        render_profile=spec.render_profile)
+        encoder = _worker_encoder(spec)
     except Exception:  # noqa: BLE001 - reported to the main process, which decides
         conn.send(("error", traceback.format_exc(limit=3)))
         return
@@ -93,9 +102,28 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
                     obs, *_ = env.step(SETTLE_ACTION)
             else:
                 obs, *_ = env.step(payload)
-            conn.send(("obs", ({k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}, env.success())))
+            sent = {k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}
+            if encoder is not None:
+                sent["features"] = encoder(sent)
+            conn.send(("obs", (sent, env.success())))
         except Exception as err:  # noqa: BLE001 - MuJoCo instabilities surface as exceptions
             conn.send(("error", f"{type(err).__name__}: {err}"))
+
+
+def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray]], np.ndarray] | None:
+    """``obs -> (2, *feature shape)`` for agentview and eye-in-hand, rounded through fp16
+    as the feature cache stores them; one thread, as every process shares the cores."""
+    if spec.vision is None:
+        return None
+    from t2s.models.encoders import VisionEncoder
+
+    vision = VisionEncoder(form=spec.vision, image_size=spec.image_size, threads=1)
+
+    def encode(obs: dict[str, np.ndarray]) -> np.ndarray:
+        images = np.stack([obs["agentview_rgb"], obs["eye_in_hand_rgb"]])
+        return vision.encode(images).astype(np.float16).astype(np.float32)
+
+    return encode
 
 
 class _Worker:
@@ -240,16 +268,17 @@ class EnvPool:
 
 
 class PolicyActor:
-    """A trained policy as an ``ActionSource``: frozen encoders, one history per env slot.
+    """A trained policy as an ``ActionSource``: one history per env slot, acting on the
+    features the workers encoded (``EnvSpec.vision``).
 
     ``binary_gripper``: send the gripper command's sign, as the demonstrations do (DESIGN
     §9); an ensembled or regressed command near 0 would leave the gripper half shut.
     ``threads``: torch's intra-op threads while acting (``EvalConfig.threads``).
     """
 
-    def __init__(self, policy, task: int, language: np.ndarray, vision, greedy: bool = False,
+    def __init__(self, policy, task: int, language: np.ndarray, greedy: bool = False,
                  binary_gripper: bool = True, threads: int | None = 1) -> None:
-        self.policy, self.task, self.language, self.vision, self.greedy = policy, task, language, vision, greedy
+        self.policy, self.task, self.language, self.greedy = policy, task, language, greedy
         self.binary_gripper, self.threads = binary_gripper, threads
         self.histories: dict[int, Any] = {}
 
@@ -257,11 +286,11 @@ class PolicyActor:
         self.histories[slot] = self.policy.new_history(self.language)
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
-        images = np.stack([o[k] for o in obs for k in ("agentview_rgb", "eye_in_hand_rgb")])
-        features = self.vision.encode(images).reshape(len(obs), 2, *self.vision.output_shape)
-        features = features.astype(np.float16).astype(np.float32)  # as the cache stores them
+        if "features" not in obs[0]:
+            raise T2SError("PolicyActor acts on encoded features: build the EnvPool with EnvSpec(vision=...)")
         histories = [self.histories[s] for s in slots]
-        for history, o, f in zip(histories, obs, features):
+        for history, o in zip(histories, obs):
+            f = o["features"]
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
         with torch_threads(self.threads):

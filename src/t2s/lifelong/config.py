@@ -40,8 +40,9 @@ class EvalConfig:
     max_steps: int = 600
     every: int = 5  # evaluate the current task every N epochs (and after epoch 1 and the last)
     workers: int = 2  # env processes; the policy runs batched in the main process
-    # Intra-op threads of the policy and encoder in the main process, which shares the cores
-    # with the env workers: with more, every op waits for a descheduled thread.
+    # Intra-op threads of the policy in the main process, which shares the cores with the env
+    # workers (they encode their cameras on one thread each): with more, every op waits for
+    # a descheduled thread.
     threads: int = 1
     greedy: bool = False  # GMM: sample (LIBERO) or take the likeliest mode's mean
     keep_best: bool = True  # reload the best evaluated checkpoint at the end of a task

@@ -199,14 +199,10 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 class Evaluator:
-    """Evaluations of a run: one env pool at a time (the task being evaluated), one encoder."""
+    """Evaluations of a run: one env pool at a time (the task being evaluated)."""
 
     def __init__(self, results: RunResults, features: dict[int, TaskFeatures], config: RunConfig) -> None:
-        from t2s.models.encoders import VisionEncoder
-
         self.results, self.features, self.config = results, features, config
-        size = features[0].meta["image_size"][0]
-        self.vision = VisionEncoder(form=config.policy.visual, image_size=size, threads=config.eval.threads)
         self.pool = None
 
     def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
@@ -217,7 +213,7 @@ class Evaluator:
         pool = self._pool(task_id)
         states = evaluation_init_states(self.results.suite, task_id)
         episodes = min(self.config.eval.episodes, len(states))
-        actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language, self.vision,
+        actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language,
                             greedy=self.config.eval.greedy, threads=self.config.eval.threads)
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
@@ -236,7 +232,7 @@ class Evaluator:
         from t2s.envs.rollout import EnvPool, EnvSpec
 
         f = next(f for f in self.features.values() if f.task_id == task_id)
-        spec = EnvSpec(self.results.suite, task_id, f.meta["image_size"][0], f.render_profile)
+        spec = EnvSpec(self.results.suite, task_id, f.meta["image_size"][0], f.render_profile, self.config.policy.visual)
         if self.pool is None or self.pool.spec != spec:
             self.close()
             self.pool = EnvPool(spec, min(self.config.eval.workers, self.config.eval.episodes))

@@ -108,7 +108,6 @@ def evaluate_single(
     from t2s.envs.rollout import EnvPool, EnvSpec, EpisodeResult, PolicyActor
     from t2s.envs.suites import evaluation_init_states
     from t2s.envs.video import VideoRecorder
-    from t2s.models.encoders import VisionEncoder
     from t2s.models.policy import Policy
 
     run_dir = Path(run_dir)
@@ -123,10 +122,9 @@ def evaluate_single(
         raise T2SError(f"--episodes must lie in 1..{len(init_states)} (the suite's evaluation init states)")
     policy = Policy.load(run_dir / POLICY_FILE)
     language = np.load(Path(run["features"]["path"]) / "language.npy")
-    vision = VisionEncoder(form=config.policy.visual, image_size=run["image_size"], threads=config.eval.threads)
     torch.manual_seed(seed)
-    actor = PolicyActor(policy, 0, language, vision, greedy=config.eval.greedy, threads=config.eval.threads)
-    spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"])
+    actor = PolicyActor(policy, 0, language, greedy=config.eval.greedy, threads=config.eval.threads)
+    spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"], config.policy.visual)
     start = time.perf_counter()
     recorder = VideoRecorder(video) if video is not None else None
 
