@@ -31,8 +31,9 @@ from t2s.threads import torch_threads
 
 SETTLE_STEPS = 5
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
+CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")  # in the order the policy takes them
 #: What a worker sends back per step: the policy's inputs, nothing else.
-POLICY_OBS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+POLICY_OBS = (*CAMERAS, "joint_states", "gripper_states")
 #: Eval episodes are seeded apart from demo placements (bench/generate use the plain triple).
 EVAL_SEED_OFFSET = 1_000_003
 
@@ -120,7 +121,7 @@ def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray]], np.ndarr
     vision = VisionEncoder(form=spec.vision, image_size=spec.image_size, threads=1)
 
     def encode(obs: dict[str, np.ndarray]) -> np.ndarray:
-        images = np.stack([obs["agentview_rgb"], obs["eye_in_hand_rgb"]])
+        images = np.stack([obs[k] for k in CAMERAS])
         return vision.encode(images).astype(np.float16).astype(np.float32)
 
     return encode

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from t2s.envs.rollout import EpisodeResult
+from t2s.envs.rollout import CAMERAS, EpisodeResult
 from t2s.files import TMP_MARK
 
 FPS = 20  # LIBERO's control frequency: the video plays in real time
-CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")
 
 
 class VideoRecorder:

@@ -125,8 +125,8 @@ def evaluate_single(
     torch.manual_seed(seed)
     actor = PolicyActor(policy, 0, language, greedy=config.eval.greedy, threads=config.eval.threads)
     spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"], config.policy.visual)
-    start = time.perf_counter()
     recorder = VideoRecorder(video) if video is not None else None
+    start = time.perf_counter()
 
     def episode_done(result: EpisodeResult) -> None:
         if recorder is not None:

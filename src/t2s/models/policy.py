@@ -321,8 +321,9 @@ class Policy(nn.Module):
         """
         state = _read_checkpoint(path)
         extra = state["_extra_state"]
-        if cls is Policy and extra["kind"] in POLICY_KINDS:
-            cls = POLICY_KINDS[extra["kind"]]
+        kinds = {kind.__name__: kind for kind in ARCHITECTURES.values()}
+        if cls is Policy and extra["kind"] in kinds:
+            cls = kinds[extra["kind"]]
         if extra["kind"] != cls.__name__:
             raise T2SError(f"{path} holds a {extra['kind']}, not a {cls.__name__}; load it with {extra['kind']}.load")
         names = {f.name for f in fields(PolicyConfig)}
@@ -406,15 +407,14 @@ class LinearPolicy(Policy):
         return list(self.parameters())
 
 
-POLICY_KINDS: dict[str, type[Policy]] = {"T2SPolicy": T2SPolicy, "LinearPolicy": LinearPolicy}
+#: ``t2s``: the tokenized policy; ``linear``: its ``nn.Linear`` twin (the baselines').
+ARCHITECTURES: dict[str, type[Policy]] = {"t2s": T2SPolicy, "linear": LinearPolicy}
 
 
 def make_policy(architecture: str, config: PolicyConfig, num_tasks: int) -> Policy:
-    """``t2s``: the tokenized policy; ``linear``: its ``nn.Linear`` twin (the baselines')."""
-    kinds = {"t2s": T2SPolicy, "linear": LinearPolicy}
-    if architecture not in kinds:
-        raise T2SError(f"unknown policy architecture {architecture!r}; choose one of: {', '.join(kinds)}")
-    return kinds[architecture](config, num_tasks=num_tasks)
+    if architecture not in ARCHITECTURES:
+        raise T2SError(f"unknown policy architecture {architecture!r}; choose one of: {', '.join(ARCHITECTURES)}")
+    return ARCHITECTURES[architecture](config, num_tasks=num_tasks)
 
 
 class History:
