@@ -10,6 +10,16 @@ from pathlib import Path
 import pytest
 
 
+def video_frames(path: Path) -> int:
+    """How many frames an MP4 holds, as a player decodes them."""
+    import cv2
+
+    capture, frames = cv2.VideoCapture(str(path)), 0
+    while capture.read()[0]:
+        frames += 1
+    return frames
+
+
 def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run the real `t2s` command line in a fresh process."""
     return subprocess.run(

@@ -7,11 +7,12 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, video_frames
 
 from t2s import T2SError
 from t2s.data.features import build_features
@@ -67,6 +68,20 @@ def test_t2s_old_task_outputs_survive_the_run_bit_for_bit(data: Path, tmp_path: 
         with torch.no_grad():
             outputs.append(policy(policy.dummy_batch(3, 2, seed=1), 0)["features"])
     assert torch.equal(outputs[0], outputs[1])
+
+
+def test_videos_show_every_evaluation_episode_of_a_run(data: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    results = start_run(replace(_request(data, out, "sequential"), video=True))
+    folders = {p.relative_to(out / "videos").as_posix() for p in (out / "videos").glob("*/*")}
+    assert folders == {"after00/task00-epoch001", "after00/task00-final", "after01/task01-epoch001",
+                       "after01/task01-final", "after01/task00-final"}
+    for e in results.evaluations:
+        stage = "final" if e.epoch is None else f"epoch{e.epoch:03d}"
+        (episode,) = e.episode_results
+        (video,) = (out / "videos" / f"after{e.after_task:02d}" / f"task{e.task:02d}-{stage}").iterdir()
+        assert video.name == f"ep000-{'success' if episode['success'] else 'fail'}.mp4"
+        assert video_frames(video) == episode["steps"] + 1
 
 
 def test_unknown_algorithm_and_options_are_clear_errors():

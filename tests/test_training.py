@@ -7,11 +7,10 @@ import json
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_SUITE, SMALL_TASK
+from conftest import SMALL_SUITE, SMALL_TASK, video_frames
 
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
@@ -149,7 +148,4 @@ def test_the_linear_twin_trains_and_evaluates_through_the_same_commands(cli, sma
     (episode,) = json.loads((run / "eval.json").read_text())["results"]
     (video,) = (tmp_path / "videos").iterdir()
     assert video.name == f"ep000-{'success' if episode['success'] else 'fail'}.mp4"
-    capture, frames = cv2.VideoCapture(str(video)), 0
-    while capture.read()[0]:
-        frames += 1
-    assert frames == episode["steps"] + 1  # the reset's observation, then one per step
+    assert video_frames(video) == episode["steps"] + 1  # the reset's observation, then one per step

@@ -32,6 +32,7 @@ def reproduce(
     data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>)."),
     out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: runs/<suite>_<algo>_<profile>_s<seed>)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+    video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Demos → features → lifelong run → report, for one suite and algorithm."""
     from t2s.cli.features import print_table
@@ -54,9 +55,9 @@ def reproduce(
     print_table([open_features(p) for p, _ in build_features(data)], "")
     console.rule(f"3/4 {algo} run in {out}")
     if (out / RESULTS_FILE).exists():
-        results = resume_run(out, progress_events())
+        results = resume_run(out, progress_events(), video)
     else:
-        request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False))
+        request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False), video=video)
         results = start_run(request, progress_events())
     print_summary(results, out)
     console.rule("4/4 report")

@@ -44,13 +44,14 @@ def run(
     naive_tokens: bool = typer.Option(False, "--naive-tokens", help="T2S: fresh tokens per task, none shared."),
     option: list[str] = typer.Option(None, "--algo-option", help="Algorithm option name=value (e.g. lam=1e4)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+    video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Learn the tasks one after another; evaluate, checkpoint and record everything."""
     from t2s.lifelong.runner import RunRequest, resume_run, start_run
 
     events = progress_events()
     if resume is not None:
-        results = resume_run(resume, events)
+        results = resume_run(resume, events, video)
         out = resume
     else:
         if suite is None or out is None:
@@ -58,7 +59,8 @@ def run(
         req = RunRequest(suite=suite, algo=algo, task_ids=task_order(suite, tasks, order, order_seed),
                          data=data or Path("data/demos") / suite, out=out,
                          config=_config(profile, seed, overrides), algo_options=algo_options(algo, option, mu,
-                                                                                          guidance, naive_tokens))
+                                                                                          guidance, naive_tokens),
+                         video=video)
         results = start_run(req, events)
     print_summary(results, out)
 

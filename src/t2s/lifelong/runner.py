@@ -35,6 +35,7 @@ from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
 
 CHECKPOINTS = "checkpoints"
+VIDEOS = "videos"
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class RunRequest:
     out: Path
     config: RunConfig
     algo_options: dict[str, Any] = field(default_factory=dict)
+    video: bool = False  # one MP4 per evaluation episode under RUN/videos (t2s.envs.video)
 
 
 @dataclass
@@ -85,15 +87,15 @@ def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
         data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options),
     )
     results.save(req.out)
-    return _continue(Path(req.out), results, features, events)
+    return _continue(Path(req.out), results, features, events, req.video)
 
 
-def resume_run(out: Path, events: Events = Events()) -> RunResults:
+def resume_run(out: Path, events: Events = Events(), video: bool = False) -> RunResults:
     """Continue the run in ``out`` from its last finished task."""
     results = RunResults.load(out)
     config = RunConfig.from_dict(results.config)
     features = _task_features(results.suite, results.task_ids, Path(results.data), config)
-    return _continue(Path(out), results, features, events)
+    return _continue(Path(out), results, features, events, video)
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
@@ -105,7 +107,8 @@ def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfi
     return features
 
 
-def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures], events: Events) -> RunResults:
+def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures], events: Events,
+              video: bool) -> RunResults:
     config = RunConfig.from_dict(results.config)
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
@@ -115,7 +118,7 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
     # Evaluations of a task that was cut short are redone, as are its statistics.
     results.evaluations = [e for e in results.evaluations if e.after_task < start]
     results.train = results.train[:start]
-    evaluator = Evaluator(results, features, config)
+    evaluator = Evaluator(results, features, config, out / VIDEOS if video else None)
     try:
         if algo.joint:
             _learn_jointly(algo, results, features, config, evaluator, out, events)
@@ -199,15 +202,22 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 class Evaluator:
-    """Evaluations of a run: one env pool at a time (the task being evaluated)."""
+    """Evaluations of a run: one env pool at a time (the task being evaluated).
 
-    def __init__(self, results: RunResults, features: dict[int, TaskFeatures], config: RunConfig) -> None:
-        self.results, self.features, self.config = results, features, config
+    ``video``: a folder that gets one MP4 per episode, grouped by evaluation:
+    ``after03/task01-final/ep000-fail.mp4`` (row 3 of the success matrix) or
+    ``after03/task03-epoch020/…`` (task 3 while it trains).
+    """
+
+    def __init__(self, results: RunResults, features: dict[int, TaskFeatures], config: RunConfig,
+                 video: Path | None = None) -> None:
+        self.results, self.features, self.config, self.video = results, features, config, video
         self.pool = None
 
     def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
         from t2s.envs.rollout import PolicyActor
         from t2s.envs.suites import evaluation_init_states
+        from t2s.envs.video import VideoRecorder
 
         task_id = self.results.task_ids[task]
         pool = self._pool(task_id)
@@ -215,12 +225,15 @@ class Evaluator:
         episodes = min(self.config.eval.episodes, len(states))
         actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language,
                             greedy=self.config.eval.greedy, threads=self.config.eval.threads)
+        stage = "final" if epoch is None else f"epoch{epoch:03d}"
+        recorder = VideoRecorder(self.video / f"after{after_task:02d}" / f"task{task:02d}-{stage}") if self.video else None
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
             torch.manual_seed(derived_seed(self.config.seed, after_task, epoch or 0, task))
             with algo.evaluating(task):
                 episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
-                                                self.config.seed)
+                                                self.config.seed, recorder and recorder.finish,
+                                                recorder and recorder.frame)
         return Evaluation(
             after_task=after_task, epoch=epoch, task=task, episodes=episodes,
             successes=sum(r.success for r in episode_results),
