@@ -84,6 +84,34 @@ def test_videos_show_every_evaluation_episode_of_a_run(data: Path, tmp_path: Pat
         assert video_frames(video) == episode["steps"] + 1
 
 
+USER_ALGORITHM = '''
+import torch
+from t2s.lifelong.algorithms import Algorithm
+
+class Recorder(Algorithm):
+    """Sequential fine-tuning that notes how many torch threads its own hooks ran on."""
+    threads = []
+
+    def end_task(self, k, data):
+        Recorder.threads.append(torch.get_num_threads())
+
+    def report(self):
+        return {"hook_threads": Recorder.threads}
+'''
+
+
+def test_an_algorithm_from_outside_t2s_runs_with_its_hooks_pinned_to_the_run_threads(
+        data: Path, tmp_path: Path, monkeypatch):
+    (tmp_path / "my_lifelong.py").write_text(USER_ALGORITHM)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    torch.set_num_threads(2)
+    request = _request(data, tmp_path / "run", "my_lifelong:Recorder")
+    results = start_run(request)
+    assert results.finished_tasks == 2
+    assert results.extra["hook_threads"] == [request.config.train.threads] * 2
+    assert torch.get_num_threads() == 2  # restored after the run
+
+
 def test_unknown_algorithm_and_options_are_clear_errors():
     with pytest.raises(T2SError, match="unknown algorithm 'nope'.*t2s"):
         algorithm_class("nope")

@@ -33,6 +33,7 @@ from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
 from t2s.lifelong.single_task import find_task_features
 from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
+from t2s.threads import torch_threads
 
 CHECKPOINTS = "checkpoints"
 VIDEOS = "videos"
@@ -119,12 +120,15 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
     results.evaluations = [e for e in results.evaluations if e.after_task < start]
     results.train = results.train[:start]
     evaluator = Evaluator(results, features, config, out / VIDEOS if video else None)
+    # The algorithms' own hooks (EWC's Fisher, PackNet's pruning, a user's) run torch outside
+    # the trainer too: pin the whole run, not only the training loop.
     try:
-        if algo.joint:
-            _learn_jointly(algo, results, features, config, evaluator, out, events)
-        else:
-            for k in range(start, len(results.task_ids)):
-                _learn_task(k, algo, results, features, config, evaluator, out, events)
+        with torch_threads(config.train.threads):
+            if algo.joint:
+                _learn_jointly(algo, results, features, config, evaluator, out, events)
+            else:
+                for k in range(start, len(results.task_ids)):
+                    _learn_task(k, algo, results, features, config, evaluator, out, events)
     finally:
         evaluator.close()
     return results
