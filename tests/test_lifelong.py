@@ -160,5 +160,6 @@ def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tm
     assert done.returncode == 0, done.stderr
     assert f"report: {out / 'report' / 'report.md'}" in done.stdout.replace("\n", "")
     assert (out / "report" / "report.md").is_file() and RunResults.load(out).finished_tasks == 1
+    assert "wall time of this invocation" in done.stdout and "total" in done.stdout
     again = cli(*args)  # every stage finds its work done
     assert again.returncode == 0, again.stderr

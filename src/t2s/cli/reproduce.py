@@ -8,10 +8,14 @@ after a crash or a kill continues where it stopped.
 
 from __future__ import annotations
 
+import contextlib
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.table import Table
 
 from t2s.cli.run import algo_options, print_summary, progress_events, task_order
 from t2s.cli.train import parse_overrides
@@ -49,17 +53,43 @@ def reproduce(
     data = data or Path("data/demos") / suite
     out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
     config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
-    console.rule(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}")
-    generate(GenerateRequest(suite, order, demos_per_task, data, DatasetSpec(image_size=image_size, seed=data_seed), workers=workers))
-    console.rule("2/4 features")
-    print_table([open_features(p) for p, _ in build_features(data)], "")
-    console.rule(f"3/4 {algo} run in {out}")
-    if (out / RESULTS_FILE).exists():
-        results = resume_run(out, progress_events(), video)
-    else:
-        request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False), video=video)
-        results = start_run(request, progress_events())
-    print_summary(results, out)
-    console.rule("4/4 report")
-    path = write_report([out], out / "report")
+    stages = _Stages()
+    with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
+        generate(GenerateRequest(suite, order, demos_per_task, data, DatasetSpec(image_size=image_size, seed=data_seed),
+                                 workers=workers))
+    with stages("2/4 features"):
+        print_table([open_features(p) for p, _ in build_features(data)], "")
+    with stages(f"3/4 {algo} run in {out}"):
+        if (out / RESULTS_FILE).exists():
+            results = resume_run(out, progress_events(), video)
+        else:
+            request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False),
+                                 video=video)
+            results = start_run(request, progress_events())
+        print_summary(results, out)
+    with stages("4/4 report"):
+        path = write_report([out], out / "report")
+    stages.print_summary()
     console.print(f"[bold]report: {path}[/]")
+
+
+class _Stages:
+    """Times each stage of this invocation (a resumed stage shows only what was left to do)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, title: str) -> Iterator[None]:
+        console.rule(title)
+        start = time.perf_counter()
+        yield
+        self.seconds[title] = time.perf_counter() - start
+
+    def print_summary(self) -> None:
+        table = Table(title="wall time of this invocation")
+        table.add_column("stage")
+        table.add_column("time", justify="right")
+        for title, seconds in [*self.seconds.items(), ("total", sum(self.seconds.values()))]:
+            table.add_row(title, f"{seconds / 60:.1f} min")
+        console.print(table)
