@@ -70,6 +70,25 @@ def test_t2s_old_task_outputs_survive_the_run_bit_for_bit(data: Path, tmp_path: 
     assert torch.equal(outputs[0], outputs[1])
 
 
+def test_t2s_audits_its_invariant_and_the_audit_catches_a_change(data: Path, tmp_path: Path, monkeypatch):
+    results = start_run(_request(data, tmp_path / "kept", "t2s"))
+    assert results.extra["earlier_tasks_unchanged"] == {"1": True}
+
+    from t2s.lifelong.algorithms.t2s_algo import T2S
+
+    audit = T2S.end_task
+
+    def end_task_after_a_bug(self, k, data):  # a bug that nudges tokens every task uses
+        with torch.no_grad():
+            for p in self.policy.parameters():
+                p.add_(1e-3)
+        audit(self, k, data)
+
+    monkeypatch.setattr(T2S, "end_task", end_task_after_a_bug)
+    results = start_run(_request(data, tmp_path / "broken", "t2s"))
+    assert results.extra["earlier_tasks_unchanged"] == {"1": False}
+
+
 def test_videos_show_every_evaluation_episode_of_a_run(data: Path, tmp_path: Path):
     out = tmp_path / "run"
     results = start_run(replace(_request(data, out, "sequential"), video=True))

@@ -12,7 +12,8 @@ from t2s.lifelong.results import Evaluation, RunResults
 from t2s.report import write_report
 
 
-def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False) -> Path:
+def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
+         audit: dict[str, bool] | None = None) -> Path:
     """A finished two-task run with the given success matrix (epoch-1 evaluations too)."""
     run = RunResults("libero_goal", algo, [8, 3], ["a", "b"], {"profile": "smoke", "train": {"epochs": 2},
                      "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2)
@@ -25,6 +26,8 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
         later = {"task": 1, "shared": 2, "specific": 2, "trainable_fraction": 0.5, "pool_fraction": 0.25}
         run.extra = {"tokens": {"0": {"proprio": layer, "head_map": layer},
                                 "1": {"proprio": later, "head_map": later}}}
+    if audit is not None:
+        run.extra["earlier_tasks_unchanged"] = audit
     run.save(tmp / name)
     return tmp / name
 
@@ -45,6 +48,14 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     for png in pngs:
         assert png.name in text
         assert mpimg.imread(png).shape[0] > 100
+
+
+def test_report_states_the_no_forgetting_audit_and_flags_a_failed_one(tmp_path: Path):
+    kept = _run(tmp_path, "kept", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True, audit={"1": True})
+    broken = _run(tmp_path, "broken", "t2s", 1, [[0.8], [0.2, 0.9]], tokens=True, audit={"1": False})
+    sections = write_report([kept, broken], tmp_path / "report").read_text().split("\n## ")[1:]
+    assert "bit-identical after tasks 2" in sections[0] and "FAILED" not in sections[0]
+    assert "audit FAILED" in sections[1] and "task(s) [2]" in sections[1]
 
 
 def test_unfinished_runs_are_refused(tmp_path: Path):

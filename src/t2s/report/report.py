@@ -62,6 +62,21 @@ def _matrix_md(run: RunResults) -> str:
     return "\n".join(lines)
 
 
+def _invariant_md(run: RunResults) -> list[str]:
+    """T2S's own audit: were the earlier tasks' outputs bit-identical after each new task?"""
+    audit = run.extra.get("earlier_tasks_unchanged")
+    if not audit:
+        return []
+    changed = [int(k) + 1 for k, same in audit.items() if not same]
+    checked = f"after tasks {', '.join(str(int(k) + 1) for k in audit)}"
+    if changed:
+        return [f"**No-forgetting audit FAILED**: earlier tasks' outputs changed while learning task(s) "
+                f"{changed} (checked {checked}); this is a bug, please report it.", ""]
+    return [f"No-forgetting audit: every earlier task's outputs on a fixed probe batch were bit-identical "
+            f"{checked}: a change in an earlier task's success comes from the evaluation (sampled actions, "
+            "float rounding in batched acting), not from forgetting.", ""]
+
+
 def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
     """Write ``out/report.md`` and the plots of every run; returns the report's path."""
     if not run_dirs:
@@ -92,6 +107,7 @@ def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
             f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
             _matrix_md(run), "",
+            *_invariant_md(run),
             *[f"![{f.stem}]({f.name})" for f in figures], "",
         ]
     path = out / "report.md"

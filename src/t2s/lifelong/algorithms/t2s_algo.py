@@ -12,9 +12,14 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
+import torch
+from torch import Tensor
+
 from t2s import T2SError
+from t2s.data.dataset import WindowDataset
 from t2s.data.features import TaskFeatures
 from t2s.lifelong.algorithms.base import Algorithm, register
+from t2s.lifelong.config import RunConfig
 from t2s.models.policy import Policy, T2SPolicy
 
 
@@ -35,9 +40,45 @@ class T2S(Algorithm):
             changes["guidance"] = "naive"
         return T2SPolicy(replace(policy_config, **changes), num_tasks=self.num_tasks)
 
+    def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
+        super().__init__(config, num_tasks, **options)
+        #: Task k -> whether every earlier task's outputs survived learning k bit for bit.
+        self.unchanged: dict[int, bool] = {}
+        self._before: list[dict[str, Tensor]] = []
+
     def start_task(self, k: int, features: TaskFeatures) -> None:
+        self._before = self._earlier_outputs(k)
         self.policy.add_task(k, features.language)
+
+    def end_task(self, k: int, data: WindowDataset) -> None:
+        after = self._earlier_outputs(k)
+        self.unchanged[k] = all(torch.equal(b[key], a[key]) for b, a in zip(self._before, after) for key in b)
+
+    def _earlier_outputs(self, k: int) -> list[dict[str, Tensor]]:
+        """Tasks 0..k-1's outputs on a fixed probe batch: the run audits the invariant itself.
+
+        The tests prove it for the policy; this check proves it for the run a user got, and
+        is what lets an NBT above zero be read as simulator noise, not forgetting.
+        """
+        probe = self.policy.dummy_batch(4, self.config.policy.history, seed=0)
+        training = self.policy.training
+        self.policy.eval()
+        with torch.no_grad():
+            outputs = [self.policy({**probe, "language": self._language(j).expand(4, -1)}, j) for j in range(k)]
+        self.policy.train(training)
+        return outputs
+
+    def _language(self, j: int) -> Tensor:
+        return torch.as_tensor(self.features[j].language, dtype=torch.float32)[None]
 
     def report(self) -> dict[str, Any]:
         return {"tokens": {str(task): {layer: vars(row) for layer, row in layers.items()}
-                           for task, layers in self.policy.token_report().items()}}
+                           for task, layers in self.policy.token_report().items()},
+                "earlier_tasks_unchanged": {str(k): v for k, v in self.unchanged.items() if k > 0}}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "unchanged": dict(self.unchanged)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.unchanged = dict(state.get("unchanged", {}))
