@@ -102,6 +102,12 @@ def test_unknown_override_is_refused():
         profile("smoke").with_overrides(train={"epoch": 3})
 
 
+def test_two_settings_after_one_set_get_a_hint(cli):
+    slip = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--set", "train.epochs=1", "eval.episodes=2")
+    assert slip.returncode == 2 and "--set train.epochs=1 --set eval.episodes=2" in slip.stderr.replace("\n", "")
+    assert "Traceback" not in slip.stderr
+
+
 @pytest.mark.slow
 def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos: Path, tmp_path: Path):
     run, data = tmp_path / "run", tmp_path / "demos"

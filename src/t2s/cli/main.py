@@ -6,6 +6,9 @@ exit with status 2, never as a traceback.
 
 from __future__ import annotations
 
+import re
+import sys
+
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -48,8 +51,17 @@ def tasks(suite: str = typer.Option(None, "--suite", "-s", help="Only this suite
         console.print(table)
 
 
+def check_overrides(argv: list[str]) -> None:
+    """``--set a=1 b=2`` is a natural slip; typer would only say "unexpected extra argument"."""
+    for i in range(2, len(argv)):
+        if argv[i - 2] == "--set" and re.fullmatch(r"\w+\.\w+=.*", argv[i]):
+            raise T2SError(f"{argv[i]!r} follows --set {argv[i - 1]} without its own --set: "
+                           f"write one per setting, e.g. --set {argv[i - 1]} --set {argv[i]}")
+
+
 def main() -> None:
     try:
+        check_overrides(sys.argv)
         app()
     except T2SError as err:
         Console(stderr=True).print(f"[bold red]error:[/] {err}", highlight=False)
