@@ -27,6 +27,12 @@ from t2s.models.policy import Policy, T2SPolicy
 class T2S(Algorithm):
     options = {"mu": None, "guidance": None, "naive_tokens": False}
 
+    def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
+        super().__init__(config, num_tasks, **options)
+        #: Task k -> whether every earlier task's outputs survived learning k bit for bit.
+        self.unchanged: dict[int, bool] = {}
+        self._before: list[dict[str, Tensor]] = []
+
     def make_policy(self) -> Policy:
         policy_config = self.config.policy
         changes: dict[str, Any] = {}
@@ -40,12 +46,6 @@ class T2S(Algorithm):
             changes["guidance"] = "naive"
         return T2SPolicy(replace(policy_config, **changes), num_tasks=self.num_tasks)
 
-    def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
-        super().__init__(config, num_tasks, **options)
-        #: Task k -> whether every earlier task's outputs survived learning k bit for bit.
-        self.unchanged: dict[int, bool] = {}
-        self._before: list[dict[str, Tensor]] = []
-
     def start_task(self, k: int, features: TaskFeatures) -> None:
         self._before = self._earlier_outputs(k)
         self.policy.add_task(k, features.language)
@@ -58,7 +58,7 @@ class T2S(Algorithm):
         """Tasks 0..k-1's outputs on a fixed probe batch: the run audits the invariant itself.
 
         The tests prove it for the policy; this check proves it for the run a user got, and
-        is what lets an NBT above zero be read as simulator noise, not forgetting.
+        is what lets an NBT above zero be read as evaluation noise, not forgetting.
         """
         probe = self.policy.dummy_batch(4, self.config.policy.history, seed=0)
         training = self.policy.training
