@@ -236,8 +236,8 @@ class Evaluator:
             torch.manual_seed(derived_seed(self.config.seed, after_task, epoch or 0, task))
             with algo.evaluating(task):
                 episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
-                                                self.config.seed, recorder and recorder.finish,
-                                                recorder and recorder.frame)
+                                                self.config.seed, recorder.finish if recorder else None,
+                                                recorder.frame if recorder else None)
         return Evaluation(
             after_task=after_task, epoch=epoch, task=task, episodes=episodes,
             successes=sum(r.success for r in episode_results),

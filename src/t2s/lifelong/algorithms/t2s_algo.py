@@ -29,7 +29,7 @@ class T2S(Algorithm):
 
     def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
         super().__init__(config, num_tasks, **options)
-        #: Task k -> whether every earlier task's outputs survived learning k bit for bit.
+        #: Task k ≥ 1 -> whether every earlier task's outputs survived learning k bit for bit.
         self.unchanged: dict[int, bool] = {}
         self._before: list[dict[str, Tensor]] = []
 
@@ -51,8 +51,9 @@ class T2S(Algorithm):
         self.policy.add_task(k, features.language)
 
     def end_task(self, k: int, data: WindowDataset) -> None:
-        after = self._earlier_outputs(k)
-        self.unchanged[k] = all(torch.equal(b[key], a[key]) for b, a in zip(self._before, after) for key in b)
+        if k:
+            after = self._earlier_outputs(k)
+            self.unchanged[k] = all(torch.equal(b[key], a[key]) for b, a in zip(self._before, after) for key in b)
 
     def _earlier_outputs(self, k: int) -> list[dict[str, Tensor]]:
         """Tasks 0..k-1's outputs on a fixed probe batch: the run audits the invariant itself.
@@ -74,7 +75,7 @@ class T2S(Algorithm):
     def report(self) -> dict[str, Any]:
         return {"tokens": {str(task): {layer: vars(row) for layer, row in layers.items()}
                            for task, layers in self.policy.token_report().items()},
-                "earlier_tasks_unchanged": {str(k): v for k, v in self.unchanged.items() if k > 0}}
+                "earlier_tasks_unchanged": {str(k): v for k, v in self.unchanged.items()}}
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "unchanged": dict(self.unchanged)}
