@@ -89,6 +89,39 @@ def test_t2s_audits_its_invariant_and_the_audit_catches_a_change(data: Path, tmp
     assert results.extra["earlier_tasks_unchanged"] == {"1": False}
 
 
+def _configured(request: RunRequest, **sections: dict) -> RunRequest:
+    return replace(request, config=request.config.with_overrides(**sections))
+
+
+def _stage(e) -> tuple[int, int | None, int]:
+    return e.after_task, e.epoch, e.task
+
+
+def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tmp_path: Path):
+    mse = {"head": "mse"}  # no sampling: the rollouts depend on the policy and the seeds only
+    copied = start_run(_configured(_request(data, tmp_path / "copied", "t2s"), policy=mse))
+    # One epoch per task: the final evaluation is the epoch-1 policy again; task 0 is untouched by task 1.
+    assert {_stage(e): e.reused_from for e in copied.evaluations if e.reused_from} == {
+        (0, None, 0): {"after_task": 0, "epoch": 1},
+        (1, None, 1): {"after_task": 1, "epoch": 1},
+        (1, None, 0): {"after_task": 0, "epoch": 1},
+    }
+    assert "3 of 5 evaluations were copied" in copied.reuse_note()
+    rolled = start_run(_configured(_request(data, tmp_path / "rolled", "t2s"), policy=mse,
+                                   eval={"reuse_identical": False}))
+    assert not rolled.reuse_note() and all(e.fingerprint for e in rolled.evaluations)
+    assert [(_stage(e), e.fingerprint, e.episode_results) for e in copied.evaluations] == \
+        [(_stage(e), e.fingerprint, e.episode_results) for e in rolled.evaluations]
+
+
+@pytest.mark.parametrize("algo, head", [("sequential", "mse"), ("t2s", "gmm")])
+def test_a_changed_policy_or_a_sampling_head_is_rolled_out_again(data: Path, tmp_path: Path, algo: str, head: str):
+    results = start_run(_configured(_request(data, tmp_path / "run", algo), policy={"head": head}))
+    copied = {_stage(e) for e in results.evaluations if e.reused_from}
+    # Sequential fine-tuning changed task 0's weights; a GMM head samples with a per-evaluation seed.
+    assert copied == ({(0, None, 0), (1, None, 1)} if head == "mse" else set())
+
+
 def test_videos_show_every_evaluation_episode_of_a_run(data: Path, tmp_path: Path):
     out = tmp_path / "run"
     results = start_run(replace(_request(data, out, "sequential"), video=True))

@@ -77,6 +77,7 @@ def test_training_a_new_task_leaves_earlier_tasks_bit_identical(variant, optimiz
     for task, embedding in enumerate(instructions(3, seed=1)):
         policy.add_task(task, embedding)
         before = [outputs(policy, probe, t) for t in range(task + 1)]
+        fingerprints = [policy.fingerprint(t) for t in range(task + 1)]
         params = policy.trainable_parameters()
         if optimizer_over == "all parameters":  # the trap of DESIGN §2 at its worst
             policy.requires_grad_(True)
@@ -87,8 +88,22 @@ def test_training_a_new_task_leaves_earlier_tasks_bit_identical(variant, optimiz
             for key in before[old]:
                 assert torch.equal(before[old][key], after[old][key]), f"task {task} changed task {old}'s {key}"
         assert all(not torch.equal(before[task][k], after[task][k]) for k in before[task]), "task did not train"
+        # What the runner relies on to copy an evaluation: unchanged tasks keep their fingerprint.
+        assert [policy.fingerprint(t) for t in range(task)] == fingerprints[:task]
+        assert policy.fingerprint(task) != fingerprints[task]
     shared = [row.shared for layers in policy.token_report().values() for row in layers.values()]
     assert sum(shared) > 0, "no token was shared: detached shared tokens went untested"
+
+
+def test_the_twins_fingerprint_follows_every_weight_and_the_input_statistics():
+    twin, copy = LinearPolicy(config(head="mse")), LinearPolicy(config(head="mse"))
+    assert twin.fingerprint(0) == copy.fingerprint(0) == twin.fingerprint(1)  # one network for all tasks
+    train(twin, 0, list(twin.parameters()), steps=1)
+    assert twin.fingerprint(0) != copy.fingerprint(0)
+    copy.load_state_dict(twin.state_dict())
+    assert twin.fingerprint(0) == copy.fingerprint(0)
+    copy.fit_proprio_normalisation(torch.randn(50, copy.config.proprio_dim))
+    assert twin.fingerprint(0) != copy.fingerprint(0)
 
 
 def test_every_parameter_is_a_pool_token():

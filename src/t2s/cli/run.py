@@ -110,9 +110,16 @@ def progress_events():
 
     def evaluated(e) -> None:
         when = f"epoch {e.epoch}" if e.epoch is not None else "after the task"
-        tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} in {e.seconds:.0f} s")
+        how = f"in {e.seconds:.0f} s" if e.reused_from is None else f"copied from {_source(e.reused_from)} (identical policy)"
+        tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} {how}")
 
     return Events(task_started, epoch_done, evaluated)
+
+
+def _source(reused_from: dict) -> str:
+    """Where a copied evaluation was rolled out, counting tasks from 1 as the tables do."""
+    epoch = reused_from["epoch"]
+    return f"after task {reused_from['after_task'] + 1}" + (f", epoch {epoch}" if epoch is not None else "")
 
 
 def print_summary(results, out: Path) -> None:
@@ -124,6 +131,8 @@ def print_summary(results, out: Path) -> None:
     for i, row in enumerate(matrix):
         table.add_row(str(i + 1), *("" if v is None else f"{100 * v:.0f}" for v in row))
     console.print(table)
+    if reuse := results.reuse_note():
+        console.print(reuse)
     if results.joint:
         console.print(f"mean success {100 * results.final_success():.1f}% (multitask: no transfer metrics); "
                       f"results in {out / 'results.json'}")

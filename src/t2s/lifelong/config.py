@@ -46,6 +46,11 @@ class EvalConfig:
     threads: int = 1
     greedy: bool = False  # GMM: sample (LIBERO) or take the likeliest mode's mean
     keep_best: bool = True  # reload the best evaluated checkpoint at the end of a task
+    # Copy an evaluation whose policy fingerprint, task and settings equal an earlier one's
+    # instead of rolling it out again (marked ``reused_from`` in results.json): the simulator
+    # and the episode seeds are deterministic, so the rollouts would repeat exactly. Never
+    # with a sampling head (its seed differs per evaluation) or while recording videos.
+    reuse_identical: bool = True
 
 
 @dataclass(frozen=True)

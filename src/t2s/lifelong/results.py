@@ -9,6 +9,8 @@ commit, per-task training statistics, and every evaluation ever made:
 ``after_task`` and ``task`` are positions in the run's task order (0-based); ``epoch`` is
 the epoch an in-training evaluation of the current task followed, or ``null`` for the
 evaluations made after task i was finished (the rows of the success matrix).
+An evaluation whose ``fingerprint`` (policy as the task sees it, task, settings) equals an
+earlier one's is copied from it and says so in ``reused_from`` (``EvalConfig.reuse_identical``).
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ class Evaluation:
     successes: int
     episode_results: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    #: What the outcome depends on (``Evaluator.identity``); "" in runs of t2s before it.
+    fingerprint: str = ""
+    #: {"after_task": i, "epoch": e} of the evaluation this one copies (same fingerprint).
+    reused_from: dict[str, int | None] | None = None
 
     @property
     def rate(self) -> float:
@@ -89,6 +95,14 @@ class RunResults:
             else:
                 values.append(libero_curve_score([e.rate for e in curve]))
         return values
+
+    def reuse_note(self) -> str:
+        """How many evaluations were copied from identical earlier ones (empty if none)."""
+        copied = sum(e.reused_from is not None for e in self.evaluations)
+        if not copied:
+            return ""
+        return (f"{copied} of {len(self.evaluations)} evaluations were copied from an earlier evaluation of the "
+                "same task with an identical policy fingerprint and settings (eval.reuse_identical), not rolled out again.")
 
     @property
     def joint(self) -> bool:

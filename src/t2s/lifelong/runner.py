@@ -5,6 +5,11 @@ evaluating the current task after epoch 1, every ``eval.every`` epochs and after
 → reload the best evaluated epoch (``eval.keep_best``) → the algorithm's wrap-up → evaluate
 every task seen so far (row k of the success matrix) → checkpoint.
 
+An evaluation that would repeat an earlier one exactly — the same policy fingerprint for the
+task (a T2S task after later tasks were learnt; the final evaluation of a task whose last
+epoch was its best), the same settings and seeds — is copied from it, marked as such
+(``eval.reuse_identical``, on by default; off with ``--set eval.reuse_identical=false``).
+
 ``RUN/results.json`` is rewritten atomically after every evaluation; the checkpoint
 ``RUN/checkpoints/task_<k>.pt`` is written before results.json counts task k finished, so
 ``resume`` always restarts at a task boundary with exactly the state an uninterrupted run
@@ -14,9 +19,10 @@ how many draws came before, so a resumed run repeats the uninterrupted one.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +117,7 @@ def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfi
 def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures], events: Events,
               video: bool) -> RunResults:
     config = RunConfig.from_dict(results.config)
+    results.config = config.to_dict()  # settings added since the run began, at their defaults
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
     start = results.finished_tasks
@@ -219,6 +226,32 @@ class Evaluator:
         self.pool = None
 
     def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
+        identity = self.identity(algo, after_task, epoch, task)
+        earlier = self._identical(identity)
+        if earlier is not None:
+            source = earlier.reused_from or {"after_task": earlier.after_task, "epoch": earlier.epoch}
+            return replace(earlier, after_task=after_task, epoch=epoch, seconds=0.0, reused_from=source)
+        return self._roll_out(algo, after_task, epoch, task, identity)
+
+    def identity(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> str:
+        """A hash of what an evaluation's episodes depend on: the policy as task ``task`` acts
+        (``Algorithm.fingerprint``), the task, the settings, and the sampling seed if the head samples."""
+        e = self.config.eval
+        parts = [algo.fingerprint(task), task, self.results.task_ids[task], self.results.suite,
+                 e.episodes, e.max_steps, e.greedy, self.config.seed]
+        if algo.policy.head.samples(e.greedy):
+            parts.append(self._sampling_seed(after_task, epoch, task))
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+    def _identical(self, identity: str) -> Evaluation | None:
+        if not self.config.eval.reuse_identical or self.video is not None:
+            return None
+        return next((e for e in self.results.evaluations if e.fingerprint == identity), None)
+
+    def _sampling_seed(self, after_task: int, epoch: int | None, task: int) -> int:
+        return derived_seed(self.config.seed, after_task, epoch or 0, task)
+
+    def _roll_out(self, algo: Algorithm, after_task: int, epoch: int | None, task: int, identity: str) -> Evaluation:
         from t2s.envs.rollout import PolicyActor
         from t2s.envs.suites import evaluation_init_states
         from t2s.envs.video import VideoRecorder
@@ -233,7 +266,7 @@ class Evaluator:
         recorder = VideoRecorder(self.video / f"after{after_task:02d}" / f"task{task:02d}-{stage}") if self.video else None
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
-            torch.manual_seed(derived_seed(self.config.seed, after_task, epoch or 0, task))
+            torch.manual_seed(self._sampling_seed(after_task, epoch, task))
             with algo.evaluating(task):
                 episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
                                                 self.config.seed, recorder.finish if recorder else None,
@@ -242,7 +275,7 @@ class Evaluator:
             after_task=after_task, epoch=epoch, task=task, episodes=episodes,
             successes=sum(r.success for r in episode_results),
             episode_results=[r.to_dict() for r in episode_results],
-            seconds=time.perf_counter() - start,
+            seconds=time.perf_counter() - start, fingerprint=identity,
         )
 
     def _pool(self, task_id: int):

@@ -52,6 +52,10 @@ class GMMHead:
         steps = mask.amax(-1)
         return (nll * steps).sum() / steps.sum().clamp_min(1)
 
+    def samples(self, greedy: bool) -> bool:
+        """Whether ``predict`` draws random numbers (then a rollout depends on the torch seed)."""
+        return not greedy
+
     def predict(self, out: dict[str, Tensor], greedy: bool = False) -> Tensor:
         """A chunk ``(..., chunk, action_dim)``: sampled as LIBERO evaluates, or the likeliest mode's mean."""
         means, stds, logits = out["means"], out["stds"], out["logits"]
@@ -81,6 +85,9 @@ class MSEHead:
         """Mean squared error over the real targets."""
         squared = (out["actions"] - actions).pow(2).mean(-1)
         return (squared * mask).sum() / mask.sum().clamp_min(1)
+
+    def samples(self, greedy: bool) -> bool:
+        return False
 
     def predict(self, out: dict[str, Tensor], greedy: bool = False) -> Tensor:
         return out["actions"]

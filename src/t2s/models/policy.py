@@ -30,6 +30,7 @@ needed for it.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import itertools
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
@@ -275,6 +276,25 @@ class Policy(nn.Module):
         return {"language": (b, c.language_dim), "proprio": (b, t, c.proprio_dim), "agentview": view,
                 "eye_in_hand": view, "actions": (b, t, c.chunk, c.action_dim)}
 
+    def fingerprint(self, task: int) -> str:
+        """A hash of everything the policy's outputs for ``task`` depend on.
+
+        Equal fingerprints mean equal outputs on every input, so a runner may copy an earlier
+        evaluation rather than repeat it (``EvalConfig.reuse_identical``). A Pattention layer
+        contributes only the tokens the task gathers: later tasks' fresh tokens leave an
+        earlier task's fingerprint as it was, which is T2S's invariant in one string.
+        """
+        digest = hashlib.sha256(repr(self.get_extra_state()).encode())
+        layers = pools.pattention_layers(self)
+        for name, tensor in self.state_dict().items():
+            if isinstance(tensor, Tensor) and not any(name.startswith(f"{layer}.") for layer in layers):
+                _hash_tensor(digest, name, tensor)
+        for name, layer in layers.items():
+            keys, values = layer.task_tokens(task)
+            _hash_tensor(digest, f"{name}.keys", keys)
+            _hash_tensor(digest, f"{name}.values", values)
+        return digest.hexdigest()
+
     def dummy_batch(self, batch_size: int, seq_len: int, seed: int = 0) -> dict[str, Tensor]:
         """A valid random batch (features, actions in (-1, 1)), for tests and shape checks."""
         g = torch.Generator().manual_seed(seed)
@@ -469,6 +489,11 @@ def _with_constant(x: Tensor) -> Tensor:
 def _pad_steps(x: Tensor, steps: int) -> Tensor:
     """Repeat the last step of ``x`` (1, T, ...) up to ``steps`` steps."""
     return torch.cat([x, x[:, -1:].expand(-1, steps - x.shape[1], *x.shape[2:])], dim=1)
+
+
+def _hash_tensor(digest: Any, name: str, tensor: Tensor) -> None:
+    digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+    digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
 
 
 def _read_checkpoint(path: str | Path) -> dict[str, Any]:

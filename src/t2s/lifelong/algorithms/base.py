@@ -9,6 +9,8 @@ checkpoints, resume — and calls an algorithm only at these points:
     after_step()                after every optimiser step (PackNet re-freezes weights)
     end_task(k, data)           after training task k (EWC's Fisher, PackNet's pruning)
     policy_task(j), evaluating(j)  how the policy acts when task j is evaluated
+                                (and so its ``fingerprint(j)``: equal ones let the runner
+                                copy an evaluation instead of repeating it)
 
 Everything that must survive a resume lives in ``state_dict``. A new algorithm is one
 file: subclass :class:`Algorithm`, decorate it with ``@register("name")`` and import it in
@@ -104,6 +106,11 @@ class Algorithm:
     def evaluating(self, j: int) -> contextlib.AbstractContextManager:
         """The policy as it acts for task j, while evaluating it (PackNet masks later weights)."""
         return contextlib.nullcontext()
+
+    def fingerprint(self, j: int) -> str:
+        """The policy as it acts for task j (``Policy.fingerprint`` inside ``evaluating(j)``)."""
+        with self.evaluating(j):
+            return self.policy.fingerprint(self.policy_task(j))
 
     def report(self) -> dict[str, Any]:
         """Anything worth keeping in results.json (T2S: its token usage)."""
