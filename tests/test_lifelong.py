@@ -106,10 +106,10 @@ def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tm
         (1, None, 1): {"after_task": 1, "epoch": 1},
         (1, None, 0): {"after_task": 0, "epoch": 1},
     }
-    assert "3 of 5 evaluations were copied" in copied.reuse_note()
+    assert "3 of 5 evaluations were copied" in copied.cost_note()
     rolled = start_run(_configured(_request(data, tmp_path / "rolled", "t2s"), policy=mse,
                                    eval={"reuse_identical": False}))
-    assert not rolled.reuse_note() and all(e.fingerprint for e in rolled.evaluations)
+    assert "copied" not in rolled.cost_note() and all(e.fingerprint for e in rolled.evaluations)
     assert [(_stage(e), e.fingerprint, e.episode_results) for e in copied.evaluations] == \
         [(_stage(e), e.fingerprint, e.episode_results) for e in rolled.evaluations]
 

@@ -18,9 +18,13 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
     run = RunResults("libero_goal", algo, [8, 3], ["a", "b"], {"profile": "smoke", "train": {"epochs": 2},
                      "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2)
     for i, row in enumerate(rates):
-        run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2)))
+        run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
+        run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
         for j in range(i + 1):
-            run.evaluations.append(Evaluation(i, None, j, 10, round(10 * row[j])))
+            run.evaluations.append(Evaluation(i, None, j, 10, round(10 * row[j]), seconds=60.0))
+    if algo == "t2s":  # task 1's row copied task 0's first final evaluation, as T2S runs do
+        run.evaluations[-2] = Evaluation(1, None, 0, 10, round(10 * rates[1][0]),
+                                         reused_from={"after_task": 0, "epoch": None})
     if tokens:
         layer = {"task": 0, "shared": 0, "specific": 4, "trainable_fraction": 1.0, "pool_fraction": 0.5}
         later = {"task": 1, "shared": 2, "specific": 2, "trainable_fraction": 0.5, "pool_fraction": 0.25}
@@ -43,6 +47,10 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     # FWT: seeds 0 and 1 give 85 and 65 -> mean 75, standard error 10; NBT 0 for both
     assert "| t2s | 75.0 ± 10.0 (n=2) | 0.0 ± 0.0 | " in text
     assert "| sequential | 90.0 | 80.0 | 70.0 |" in text  # AUC: mean((90+10)/2, 90)
+    sections = text.split("\n## ")[1:]
+    assert "Training 4 min; evaluation 4 min for the 4 evaluations rolled out; 1 of 5 evaluations were copied" \
+        in sections[0]
+    assert "Training 4 min; evaluation 5 min for the 5 evaluations rolled out." in sections[2]
     pngs = sorted((tmp_path / "report").glob("*.png"))
     assert len(pngs) == 3 * 2 + 2, [p.name for p in pngs]  # matrix + curves each, tokens for T2S
     for png in pngs:

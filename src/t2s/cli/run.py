@@ -131,8 +131,7 @@ def print_summary(results, out: Path) -> None:
     for i, row in enumerate(matrix):
         table.add_row(str(i + 1), *("" if v is None else f"{100 * v:.0f}" for v in row))
     console.print(table)
-    if reuse := results.reuse_note():
-        console.print(reuse)
+    console.print(results.cost_note())
     if results.joint:
         console.print(f"mean success {100 * results.final_success():.1f}% (multitask: no transfer metrics); "
                       f"results in {out / 'results.json'}")

@@ -96,13 +96,20 @@ class RunResults:
                 values.append(libero_curve_score([e.rate for e in curve]))
         return values
 
-    def reuse_note(self) -> str:
-        """How many evaluations were copied from identical earlier ones (empty if none)."""
-        copied = sum(e.reused_from is not None for e in self.evaluations)
-        if not copied:
-            return ""
-        return (f"{copied} of {len(self.evaluations)} evaluations were copied from an earlier evaluation of the "
-                "same task with an identical policy fingerprint and settings (eval.reuse_identical), not rolled out again.")
+    def cost_note(self) -> str:
+        """Where the run's time went, and how many evaluations were copied, not rolled out.
+
+        Summed from the stored timings, so it holds for a run resumed across sessions too.
+        """
+        training = sum(epoch["seconds"] for task in self.train for epoch in task) / 60
+        rolled = [e for e in self.evaluations if e.reused_from is None]
+        note = (f"Training {training:.0f} min; evaluation {sum(e.seconds for e in rolled) / 60:.0f} min "
+                f"for the {len(rolled)} evaluations rolled out")
+        copied = len(self.evaluations) - len(rolled)
+        if copied:
+            note += (f"; {copied} of {len(self.evaluations)} evaluations were copied from an earlier one of the "
+                     "same task with an identical policy fingerprint and settings (eval.reuse_identical)")
+        return note + "."
 
     @property
     def joint(self) -> bool:

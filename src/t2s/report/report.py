@@ -108,7 +108,7 @@ def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
             _matrix_md(run), "",
             *_invariant_md(run),
-            *([run.reuse_note(), ""] if run.reuse_note() else []),
+            run.cost_note(), "",
             *[f"![{f.stem}]({f.name})" for f in figures], "",
         ]
     path = out / "report.md"
