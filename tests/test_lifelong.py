@@ -107,6 +107,7 @@ def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tm
         (1, None, 0): {"after_task": 0, "epoch": 1},
     }
     assert "3 of 5 evaluations were copied" in copied.cost_note()
+    assert copied.warnings[0].startswith("task 1 (") and "more than eval.max_steps=3" in copied.warnings[0]
     rolled = start_run(_configured(_request(data, tmp_path / "rolled", "t2s"), policy=mse,
                                    eval={"reuse_identical": False}))
     assert "copied" not in rolled.cost_note() and all(e.fingerprint for e in rolled.evaluations)
@@ -215,3 +216,6 @@ def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tm
     assert "wall time of this invocation" in done.stdout and "total" in done.stdout
     again = cli(*args)  # every stage finds its work done
     assert again.returncode == 0, again.stderr
+    other = cli(*args[:-1], "train.epochs=2")  # the same --out asked for other settings
+    assert other.returncode != 0 and "train.epochs: 2 → 1" in other.stderr and "Traceback" not in other.stderr
+    assert RunResults.load(out).finished_tasks == 1

@@ -32,6 +32,8 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
                                 "1": {"proprio": later, "head_map": later}}}
     if audit is not None:
         run.extra["earlier_tasks_unchanged"] = audit
+    if algo == "sequential":
+        run.warnings = ["task 2 ('b'): its demos take up to 550 steps"]
     run.save(tmp / name)
     return tmp / name
 
@@ -51,6 +53,8 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     assert "Training 4 min; evaluation 4 min for the 4 evaluations rolled out; 1 of 5 evaluations were copied" \
         in sections[0]
     assert "Training 4 min; evaluation 5 min for the 5 evaluations rolled out." in sections[2]
+    assert "**Warning**: task 2 ('b'): its demos take up to 550 steps." in sections[2]
+    assert "Warning" not in sections[0]
     pngs = sorted((tmp_path / "report").glob("*.png"))
     assert len(pngs) == 3 * 2 + 2, [p.name for p in pngs]  # matrix + curves each, tokens for T2S
     for png in pngs:

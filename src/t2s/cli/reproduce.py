@@ -61,7 +61,7 @@ def reproduce(
         print_table([open_features(p) for p, _ in build_features(data)], "")
     with stages(f"3/4 {algo} run in {out}"):
         if (out / RESULTS_FILE).exists():
-            results = resume_run(out, progress_events(), video)
+            results = resume_run(out, progress_events(), video, expected=config)
         else:
             request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False),
                                  video=video)

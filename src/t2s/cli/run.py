@@ -113,7 +113,10 @@ def progress_events():
         how = f"in {e.seconds:.0f} s" if e.reused_from is None else f"copied from {_source(e.reused_from)} (identical policy)"
         tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} {how}")
 
-    return Events(task_started, epoch_done, evaluated)
+    def warned(message: str) -> None:
+        console.print(f"[yellow]warning:[/yellow] {message}")
+
+    return Events(task_started, epoch_done, evaluated, warned)
 
 
 def _source(reused_from: dict) -> str:

@@ -74,6 +74,15 @@ class RunConfig:
         except (KeyError, TypeError) as err:
             raise T2SError(f"the stored run config does not fit this version of t2s ({err})") from None
 
+    def differences(self, other: RunConfig) -> list[str]:
+        """``section.field: mine → other's`` for every setting that differs."""
+        mine, theirs = self.to_dict(), other.to_dict()
+        out = [f"{k}: {mine[k]!r} → {theirs[k]!r}" for k in ("profile", "seed") if mine[k] != theirs[k]]
+        for section in ("policy", "train", "eval"):
+            out += [f"{section}.{k}: {v!r} → {theirs[section][k]!r}" for k, v in mine[section].items()
+                    if theirs[section][k] != v]
+        return out
+
     def with_overrides(self, **sections: dict[str, Any]) -> RunConfig:
         """Override fields per section, e.g. ``train={"epochs": 3}``; unknown names are errors."""
         changes = {}
@@ -103,11 +112,11 @@ PROFILES: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     # 2 CPU cores: a smaller transformer with one step of history learns a task in ~6 min at
     # a 10x larger lr with input noise; 60 epochs, not 20 (libero_object 0: 8/10 vs 5/10,
     # benchmarks/results/single_task.md). The current task is evaluated after epoch 1 and at
-    # the end, 10 episodes of at most 400 steps per evaluation (the policy's successes take
-    # 120-250 steps; failures, which run to the cap, dominate the evaluation time).
+    # the end, 10 episodes per evaluation at LIBERO's 600-step cap (a 400-step cap left no
+    # time for two libero_goal tasks whose generated demos take up to 550 steps).
     "laptop": ("laptop", {"epochs": 60, "lr": 1e-3, "lr_min": 1e-4, "batch_size": 64,
                           "feature_noise": 0.1, "proprio_noise": 0.2},
-               {"episodes": 10, "every": 60, "max_steps": 400}),
+               {"episodes": 10, "every": 60}),
     # CI: seconds per task; numbers mean nothing, every code path runs.
     "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3}, {"episodes": 2, "max_steps": 20, "every": 1}),
 }

@@ -62,6 +62,7 @@ class RunResults:
     train: list[list[dict[str, Any]]] = field(default_factory=list)  # per task: epoch stats
     evaluations: list[Evaluation] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)  # per-algorithm reports (token usage)
+    warnings: list[str] = field(default_factory=list)  # what may make a number mean less (runner's)
 
     # -- reading the matrix ------------------------------------------------------------
     def matrix(self) -> list[list[float | None]]:

@@ -64,6 +64,7 @@ class Events:
     task_started: Callable[[int, int, str], None] = lambda k, m, instruction: None
     epoch_done: Callable[[int, EpochStats], None] = lambda k, stats: None
     evaluated: Callable[[Evaluation], None] = lambda e: None
+    warned: Callable[[str], None] = lambda message: None
 
 
 def eval_epochs(config: RunConfig) -> set[int]:
@@ -97,12 +98,29 @@ def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
     return _continue(Path(req.out), results, features, events, req.video)
 
 
-def resume_run(out: Path, events: Events = Events(), video: bool = False) -> RunResults:
-    """Continue the run in ``out`` from its last finished task."""
+def resume_run(out: Path, events: Events = Events(), video: bool = False,
+               expected: RunConfig | None = None) -> RunResults:
+    """Continue the run in ``out`` from its last finished task.
+
+    ``expected``: the config the caller would start this run with; a run begun with other
+    settings is refused rather than silently continued with its own.
+    """
     results = RunResults.load(out)
     config = RunConfig.from_dict(results.config)
+    changed = expected.differences(config) if expected is not None else []
+    if changed:
+        raise T2SError(f"{out} holds a run started with other settings ({'; '.join(changed)}, requested → stored); "
+                       f"continue it as it is with `t2s run --resume {out}`, or give another --out")
     features = _task_features(results.suite, results.task_ids, Path(results.data), config)
     return _continue(Path(out), results, features, events, video)
+
+
+def step_cap_warnings(features: dict[int, TaskFeatures], max_steps: int) -> list[str]:
+    """Tasks whose own demos run past the evaluation cap: their failures may be for want of time."""
+    return [f"task {k + 1} ({f.instruction!r}): its demos take up to {max(f.lengths)} steps "
+            f"(mean {np.mean(f.lengths):.0f}), more than eval.max_steps={max_steps}, so its evaluations can "
+            f"fail for want of time; LIBERO caps at 600 (--set eval.max_steps=600)"
+            for k, f in features.items() if max(f.lengths) > max_steps]
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
@@ -118,6 +136,9 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
               video: bool) -> RunResults:
     config = RunConfig.from_dict(results.config)
     results.config = config.to_dict()  # settings added since the run began, at their defaults
+    results.warnings = step_cap_warnings(features, config.eval.max_steps)
+    for message in results.warnings:
+        events.warned(message)
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
     start = results.finished_tasks

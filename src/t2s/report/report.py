@@ -106,6 +106,7 @@ def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
             f"Run `{run_dir}`; profile `{config['profile']}`, {config['train']['epochs']} epochs, "
             f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
+            *[f"**Warning**: {message}." for message in run.warnings], *([""] if run.warnings else []),
             _matrix_md(run), "",
             *_invariant_md(run),
             run.cost_note(), "",
