@@ -189,11 +189,13 @@ def test_killed_run_resumes_to_the_same_results(cli, data: Path, tmp_path: Path)
     time.sleep(1.0)  # into task 1
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert RunResults.load(cut).finished_tasks <= 1
+    finished = RunResults.load(cut).finished_tasks
+    assert finished <= 1
     resumed = cli("run", "--resume", str(cut))
     assert resumed.returncode == 0, resumed.stderr
     a, b = RunResults.load(whole), RunResults.load(cut)
     assert a.matrix() == b.matrix()
+    assert b.provenance["resumed"] == [{"at_task": finished, "git_commit": a.provenance["git_commit"]}]
     strip = lambda r: [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
                        for e in r.evaluations]  # noqa: E731
     assert strip(a) == strip(b)

@@ -111,6 +111,9 @@ def resume_run(out: Path, events: Events = Events(), video: bool = False,
     if changed:
         raise T2SError(f"{out} holds a run started with other settings ({'; '.join(changed)}, requested → stored); "
                        f"continue it as it is with `t2s run --resume {out}`, or give another --out")
+    # The code that runs the rest may not be the code that began it: keep each resume's commit.
+    results.provenance.setdefault("resumed", []).append(
+        {"at_task": results.finished_tasks, "git_commit": provenance()["git_commit"]})
     features = _task_features(results.suite, results.task_ids, Path(results.data), config)
     return _continue(Path(out), results, features, events, video)
 
