@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, video_frames
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 
 from t2s import T2SError
 from t2s.data.features import build_features
@@ -172,13 +172,34 @@ def test_unknown_algorithm_and_options_are_clear_errors():
         algorithm_class("ewc")(profile("smoke"), 2, lamda=3)
 
 
+#: An ER run on the two tasks, as the resume tests start it (``--algo`` appended).
+RESUMABLE = ["run", "--suite", SMALL_SUITE, "--tasks", f"{SMALL_TASK},{SMALL_TASK}", "--profile", "smoke",
+             "--set", "train.epochs=1", "--set", "eval.episodes=1", "--set", "eval.max_steps=3",
+             "--set", "eval.workers=1"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(data: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("uninterrupted") / "run"
+    done = run_cli(*RESUMABLE, "--data", str(data), "--algo", "er", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+def _assert_same_run(whole: Path, resumed: Path) -> None:
+    """The same matrix, episodes and final weights as the uninterrupted run."""
+    a, b = RunResults.load(whole), RunResults.load(resumed)
+    assert a.matrix() == b.matrix()
+    strip = lambda r: [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
+                       for e in r.evaluations]  # noqa: E731
+    assert strip(a) == strip(b)
+    final_a, final_b = (torch.load(checkpoint_path(d, 1), weights_only=False)["policy"] for d in (whole, resumed))
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
+
+
 @pytest.mark.slow
-def test_killed_run_resumes_to_the_same_results(cli, data: Path, tmp_path: Path):
-    common = ["run", "--suite", SMALL_SUITE, "--tasks", f"{SMALL_TASK},{SMALL_TASK}", "--algo", "er",
-              "--profile", "smoke", "--data", str(data), "--set", "train.epochs=1", "--set", "eval.episodes=1",
-              "--set", "eval.max_steps=3", "--set", "eval.workers=1"]
-    whole = tmp_path / "whole"
-    assert cli(*common, "--out", str(whole)).returncode == 0
+def test_killed_run_resumes_to_the_same_results(cli, data: Path, uninterrupted: Path, tmp_path: Path):
+    common = [*RESUMABLE, "--data", str(data), "--algo", "er"]
     cut = tmp_path / "cut"
     proc = subprocess.Popen([sys.executable, "-m", "t2s.cli.main", *common, "--out", str(cut)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -193,16 +214,56 @@ def test_killed_run_resumes_to_the_same_results(cli, data: Path, tmp_path: Path)
     assert finished <= 1
     resumed = cli("run", "--resume", str(cut))
     assert resumed.returncode == 0, resumed.stderr
-    a, b = RunResults.load(whole), RunResults.load(cut)
-    assert a.matrix() == b.matrix()
-    assert b.provenance["resumed"] == [{"at_task": finished, "git_commit": a.provenance["git_commit"]}]
-    strip = lambda r: [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
-                       for e in r.evaluations]  # noqa: E731
-    assert strip(a) == strip(b)
-    final_a, final_b = (torch.load(checkpoint_path(d, 1), weights_only=False)["policy"] for d in (whole, cut))
-    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
+    _assert_same_run(uninterrupted, cut)
+    git_commit = RunResults.load(uninterrupted).provenance["git_commit"]
+    assert RunResults.load(cut).provenance["resumed"] == [{"at_task": finished, "git_commit": git_commit}]
     again = cli(*common, "--out", str(cut))
     assert again.returncode == 2 and "--resume" in again.stderr
+
+
+DIES_MID_ROW = '''
+import os
+import signal
+from pathlib import Path
+
+from t2s.lifelong.algorithms.er import ExperienceReplay
+
+
+class DiesMidRow(ExperienceReplay):
+    """ER that kill -9s its own process when it first evaluates task 0 after learning task 1."""
+    marker = Path({marker!r})
+
+    def start_task(self, k, features):
+        self.learning = k
+        super().start_task(k, features)
+
+    def evaluating(self, j):
+        if getattr(self, "learning", None) == 1 and j == 0 and not self.marker.exists():
+            self.marker.touch()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().evaluating(j)
+'''
+
+
+@pytest.mark.slow
+def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
+        cli, data: Path, uninterrupted: Path, tmp_path: Path, monkeypatch):
+    (tmp_path / "dies_mid_row.py").write_text(DIES_MID_ROW.format(marker=str(tmp_path / "killed")))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])))
+    cut = tmp_path / "cut"
+    killed = cli(*RESUMABLE, "--data", str(data), "--algo", "dies_mid_row:DiesMidRow", "--out", str(cut))
+    assert killed.returncode == -signal.SIGKILL
+    before = RunResults.load(cut)
+    assert (before.finished_tasks, before.trained_tasks) == (1, 2)
+    assert [(e.after_task, e.epoch, e.task) for e in before.evaluations][-1] == (1, None, 1)
+    resumed = cli("run", "--resume", str(cut))
+    assert resumed.returncode == 0, resumed.stderr
+    assert "the rest of its row" in resumed.stdout
+    after = RunResults.load(cut)
+    assert after.train == before.train  # task 1's epochs (and their timings) kept: not trained again
+    assert after.evaluations[:len(before.evaluations)] == before.evaluations
+    assert (after.finished_tasks, after.trained_tasks) == (2, 2)
+    _assert_same_run(uninterrupted, cut)
 
 
 @pytest.mark.slow

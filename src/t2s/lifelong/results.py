@@ -58,7 +58,8 @@ class RunResults:
     provenance: dict[str, Any]
     data: str = ""
     algo_options: dict[str, Any] = field(default_factory=dict)
-    finished_tasks: int = 0
+    finished_tasks: int = 0  # tasks whose row of the success matrix is complete
+    trained_tasks: int = 0  # tasks trained and checkpointed (finished_tasks, or one more mid-row)
     train: list[list[dict[str, Any]]] = field(default_factory=list)  # per task: epoch stats
     evaluations: list[Evaluation] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)  # per-algorithm reports (token usage)

@@ -2,18 +2,21 @@
 
 For task k of M: the algorithm's set-up → ``epochs`` epochs on the task's cached features,
 evaluating the current task after epoch 1, every ``eval.every`` epochs and after the last
-→ reload the best evaluated epoch (``eval.keep_best``) → the algorithm's wrap-up → evaluate
-every task seen so far (row k of the success matrix) → checkpoint.
+→ reload the best evaluated epoch (``eval.keep_best``) → the algorithm's wrap-up → checkpoint
+→ evaluate every task seen so far (row k of the success matrix).
 
 An evaluation that would repeat an earlier one exactly — the same policy fingerprint for the
 task (a T2S task after later tasks were learnt; a task's final evaluation, which reloaded
 its best evaluated epoch), the same settings and seeds — is copied from it, marked as such
 (``eval.reuse_identical``, on by default; off with ``--set eval.reuse_identical=false``).
 
-``RUN/results.json`` is rewritten atomically after every evaluation; the checkpoint
-``RUN/checkpoints/task_<k>.pt`` is written before results.json counts task k finished, so
-``resume`` always restarts at a task boundary with exactly the state an uninterrupted run
-had there. Every random draw derives from (seed, task[, epoch, evaluated task]), never from
+``RUN/results.json`` is rewritten atomically after every evaluation. The checkpoint
+``RUN/checkpoints/task_<k>.pt`` is written as soon as task k is trained, before its row is
+evaluated (results.json then counts it in ``trained_tasks``), and task k counts as finished
+once its row is complete; so ``resume`` restarts either at a task boundary or inside a row,
+with the row's remaining evaluations, in both cases with exactly the state an uninterrupted
+run had there — a long row cut short costs neither its training nor its finished
+evaluations. Every random draw derives from (seed, task[, epoch, evaluated task]), never from
 how many draws came before, so a resumed run repeats the uninterrupted one.
 """
 
@@ -144,12 +147,13 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
         events.warned(message)
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
-    start = results.finished_tasks
-    if start:
-        algo.load_state_dict(_load_checkpoint(checkpoint_path(out, start - 1)))
-    # Evaluations of a task that was cut short are redone, as are its statistics.
-    results.evaluations = [e for e in results.evaluations if e.after_task < start]
-    results.train = results.train[:start]
+    # Runs from before trained_tasks existed count only finished tasks.
+    trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
+    if trained:
+        algo.load_state_dict(_load_checkpoint(checkpoint_path(out, trained - 1)))
+    # A task cut short while training is trained again, from its start.
+    results.evaluations = [e for e in results.evaluations if e.after_task < trained]
+    results.train = results.train[:trained]
     evaluator = Evaluator(results, features, config, out / VIDEOS if video else None)
     # The algorithms' own hooks (EWC's Fisher, PackNet's pruning, a user's) run torch outside
     # the trainer too: pin the whole run, not only the training loop.
@@ -158,7 +162,12 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
             if algo.joint:
                 _learn_jointly(algo, results, features, config, evaluator, out, events)
             else:
-                for k in range(start, len(results.task_ids)):
+                k = results.finished_tasks
+                if trained > k:
+                    events.task_started(k, len(results.task_ids), f"{features[k].instruction} "
+                                        "(trained before the run stopped: the rest of its row)")
+                    _evaluate_row(k, [k, *range(k)], algo, results, evaluator, out, events)
+                for k in range(results.finished_tasks, len(results.task_ids)):
                     _learn_task(k, algo, results, features, config, evaluator, out, events)
     finally:
         evaluator.close()
@@ -169,7 +178,8 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
                    config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
     """Multitask: one training stage on every task's windows, then every task evaluated."""
     last = len(results.task_ids) - 1
-    if results.finished_tasks == last + 1:
+    if results.trained_tasks == last + 1:
+        _evaluate_row(last, list(range(last + 1)), algo, results, evaluator, out, events)
         return
     events.task_started(0, 1, f"all {last + 1} tasks at once")
     torch.manual_seed(derived_seed(config.seed, 0))
@@ -182,15 +192,26 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
 
 def _finish_stage(k: int, evaluate: list[int], stats: list, algo: Algorithm, results: RunResults,
                   evaluator: Evaluator, out: Path, events: Events) -> None:
-    """Evaluate the tasks of row k, checkpoint, then count the stage finished (in that order)."""
+    """Checkpoint the trained stage, then evaluate row k (the checkpoint first: see the module doc)."""
+    with atomic_path(checkpoint_path(out, k)) as tmp:
+        torch.save(algo.state_dict(), tmp)
+    results.train.extend([vars(s) for s in run] for run in stats)
+    results.trained_tasks = k + 1
+    results.save(out)
+    _evaluate_row(k, evaluate, algo, results, evaluator, out, events)
+
+
+def _evaluate_row(k: int, evaluate: list[int], algo: Algorithm, results: RunResults, evaluator: Evaluator,
+                  out: Path, events: Events) -> None:
+    """The evaluations of row k not yet stored, then stage k counts as finished."""
+    done = {e.task for e in results.evaluations if e.after_task == k and e.epoch is None}
     for j in evaluate:
+        if j in done:
+            continue
         evaluation = evaluator.run(algo, after_task=k, epoch=None, task=j)
         results.evaluations.append(evaluation)
         results.save(out)
         events.evaluated(evaluation)
-    with atomic_path(checkpoint_path(out, k)) as tmp:
-        torch.save(algo.state_dict(), tmp)
-    results.train.extend([vars(s) for s in run] for run in stats)
     results.extra = algo.report()
     results.finished_tasks = k + 1
     results.save(out)
