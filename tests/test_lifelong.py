@@ -179,11 +179,19 @@ RESUMABLE = ["run", "--suite", SMALL_SUITE, "--tasks", f"{SMALL_TASK},{SMALL_TAS
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(data: Path, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("uninterrupted") / "run"
-    done = run_cli(*RESUMABLE, "--data", str(data), "--algo", "er", "--out", str(out))
-    assert done.returncode == 0, done.stderr
-    return out
+def uninterrupted(data: Path, tmp_path_factory):
+    """The uninterrupted run of an algorithm (made once per module), to compare resumed ones with."""
+    runs: dict[str, Path] = {}
+
+    def run(algo: str) -> Path:
+        if algo not in runs:
+            out = tmp_path_factory.mktemp(f"uninterrupted_{algo}") / "run"
+            done = run_cli(*RESUMABLE, "--data", str(data), "--algo", algo, "--out", str(out))
+            assert done.returncode == 0, done.stderr
+            runs[algo] = out
+        return runs[algo]
+
+    return run
 
 
 def _assert_same_run(whole: Path, resumed: Path) -> None:
@@ -198,7 +206,7 @@ def _assert_same_run(whole: Path, resumed: Path) -> None:
 
 
 @pytest.mark.slow
-def test_killed_run_resumes_to_the_same_results(cli, data: Path, uninterrupted: Path, tmp_path: Path):
+def test_killed_run_resumes_to_the_same_results(cli, data: Path, uninterrupted, tmp_path: Path):
     common = [*RESUMABLE, "--data", str(data), "--algo", "er"]
     cut = tmp_path / "cut"
     proc = subprocess.Popen([sys.executable, "-m", "t2s.cli.main", *common, "--out", str(cut)],
@@ -214,8 +222,8 @@ def test_killed_run_resumes_to_the_same_results(cli, data: Path, uninterrupted: 
     assert finished <= 1
     resumed = cli("run", "--resume", str(cut))
     assert resumed.returncode == 0, resumed.stderr
-    _assert_same_run(uninterrupted, cut)
-    git_commit = RunResults.load(uninterrupted).provenance["git_commit"]
+    _assert_same_run(uninterrupted("er"), cut)
+    git_commit = RunResults.load(uninterrupted("er")).provenance["git_commit"]
     assert RunResults.load(cut).provenance["resumed"] == [{"at_task": finished, "git_commit": git_commit}]
     again = cli(*common, "--out", str(cut))
     assert again.returncode == 2 and "--resume" in again.stderr
@@ -226,11 +234,11 @@ import os
 import signal
 from pathlib import Path
 
-from t2s.lifelong.algorithms.er import ExperienceReplay
+from t2s.lifelong.algorithms.{module} import {base}
 
 
-class DiesMidRow(ExperienceReplay):
-    """ER that kill -9s its own process when it first evaluates task 0 after learning task 1."""
+class DiesMidRow({base}):
+    """{base} that kill -9s its own process when it first evaluates task {victim} in the last row."""
     marker = Path({marker!r})
 
     def start_task(self, k, features):
@@ -238,7 +246,8 @@ class DiesMidRow(ExperienceReplay):
         super().start_task(k, features)
 
     def evaluating(self, j):
-        if getattr(self, "learning", None) == 1 and j == 0 and not self.marker.exists():
+        in_last_row = getattr(self, "learning", 1) == 1  # multitask: no start_task, one row
+        if in_last_row and j == {victim} and not self.marker.exists():
             self.marker.touch()
             os.kill(os.getpid(), signal.SIGKILL)
         return super().evaluating(j)
@@ -246,24 +255,27 @@ class DiesMidRow(ExperienceReplay):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("algo, module, base, victim", [("er", "er", "ExperienceReplay", 0),
+                                                        ("multitask", "multitask", "Multitask", 1)])
 def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
-        cli, data: Path, uninterrupted: Path, tmp_path: Path, monkeypatch):
-    (tmp_path / "dies_mid_row.py").write_text(DIES_MID_ROW.format(marker=str(tmp_path / "killed")))
+        cli, data: Path, uninterrupted, tmp_path: Path, monkeypatch, algo: str, module: str, base: str, victim: int):
+    source = DIES_MID_ROW.format(module=module, base=base, victim=victim, marker=str(tmp_path / "killed"))
+    (tmp_path / "dies_mid_row.py").write_text(source)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])))
     cut = tmp_path / "cut"
     killed = cli(*RESUMABLE, "--data", str(data), "--algo", "dies_mid_row:DiesMidRow", "--out", str(cut))
     assert killed.returncode == -signal.SIGKILL
     before = RunResults.load(cut)
-    assert (before.finished_tasks, before.trained_tasks) == (1, 2)
-    assert [(e.after_task, e.epoch, e.task) for e in before.evaluations][-1] == (1, None, 1)
+    assert (before.finished_tasks, before.trained_tasks) == ((1, 2) if algo == "er" else (0, 2))
+    assert [(e.after_task, e.epoch) for e in before.evaluations][-1] == (1, None)  # one of the row's done
     resumed = cli("run", "--resume", str(cut))
     assert resumed.returncode == 0, resumed.stderr
-    assert "the rest of its row" in resumed.stdout
     after = RunResults.load(cut)
-    assert after.train == before.train  # task 1's epochs (and their timings) kept: not trained again
+    assert after.train == before.train  # the epochs (and their timings) kept: not trained again
     assert after.evaluations[:len(before.evaluations)] == before.evaluations
     assert (after.finished_tasks, after.trained_tasks) == (2, 2)
-    _assert_same_run(uninterrupted, cut)
+    assert "the rest of its row" in resumed.stdout
+    _assert_same_run(uninterrupted(algo), cut)
 
 
 @pytest.mark.slow

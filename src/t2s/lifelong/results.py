@@ -64,6 +64,9 @@ class RunResults:
     evaluations: list[Evaluation] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)  # per-algorithm reports (token usage)
     warnings: list[str] = field(default_factory=list)  # what may make a number mean less (runner's)
+    #: Trained on all tasks at once (multitask, or a user's joint algorithm): one row, no
+    #: transfer metrics. Stored, so reading a run never needs the algorithm's code.
+    joint: bool = False
 
     # -- reading the matrix ------------------------------------------------------------
     def matrix(self) -> list[list[float | None]]:
@@ -113,13 +116,6 @@ class RunResults:
                      "same task with an identical policy fingerprint and settings (eval.reuse_identical)")
         return note + "."
 
-    @property
-    def joint(self) -> bool:
-        """Trained on all tasks at once (multitask): one row, no transfer metrics."""
-        from t2s.lifelong.algorithms import ALGORITHMS
-
-        return getattr(ALGORITHMS.get(self.algo), "joint", False)
-
     def final_success(self) -> float:
         """Mean success over all tasks after the whole run (the last row)."""
         last = [e.rate for e in self.evaluations if e.epoch is None and e.after_task == len(self.task_ids) - 1]
@@ -148,6 +144,10 @@ class RunResults:
         if data.get("format") != FORMAT:
             raise T2SError(f"{path} is not a t2s run's results file (format {FORMAT})")
         data.pop("format")
+        if "joint" not in data:  # written before t2s stored it: only built-in algorithms ran
+            from t2s.lifelong.algorithms import ALGORITHMS
+
+            data["joint"] = getattr(ALGORITHMS.get(data.get("algo")), "joint", False)
         try:
             data["evaluations"] = [Evaluation(**e) for e in data["evaluations"]]
             return cls(**data)

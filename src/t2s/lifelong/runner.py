@@ -46,6 +46,7 @@ from t2s.threads import torch_threads
 
 CHECKPOINTS = "checkpoints"
 VIDEOS = "videos"
+RESUMED_ROW = "(trained before the run stopped: the rest of its row)"
 
 
 @dataclass(frozen=True)
@@ -89,13 +90,14 @@ def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
     if (Path(req.out) / RESULTS_FILE).exists():
         raise T2SError(f"{req.out} already holds a run; continue it with `t2s run --resume {req.out}` "
                        "or choose another --out")
-    algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
+    algo = algorithm_class(req.algo)
+    algo(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
     features = _task_features(req.suite, req.task_ids, req.data, req.config)
     results = RunResults(
         suite=req.suite, algo=req.algo, task_ids=list(req.task_ids),
         instructions=[features[k].instruction for k in range(len(req.task_ids))],
         config=req.config.to_dict(), seed=req.config.seed, provenance=provenance(),
-        data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options),
+        data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options), joint=algo.joint,
     )
     results.save(req.out)
     return _continue(Path(req.out), results, features, events, req.video)
@@ -164,8 +166,7 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
             else:
                 k = results.finished_tasks
                 if trained > k:
-                    events.task_started(k, len(results.task_ids), f"{features[k].instruction} "
-                                        "(trained before the run stopped: the rest of its row)")
+                    events.task_started(k, len(results.task_ids), f"{features[k].instruction} {RESUMED_ROW}")
                     _evaluate_row(k, [k, *range(k)], algo, results, evaluator, out, events)
                 for k in range(results.finished_tasks, len(results.task_ids)):
                     _learn_task(k, algo, results, features, config, evaluator, out, events)
@@ -179,6 +180,8 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
     """Multitask: one training stage on every task's windows, then every task evaluated."""
     last = len(results.task_ids) - 1
     if results.trained_tasks == last + 1:
+        if results.finished_tasks < last + 1:
+            events.task_started(0, 1, f"all {last + 1} tasks at once {RESUMED_ROW}")
         _evaluate_row(last, list(range(last + 1)), algo, results, evaluator, out, events)
         return
     events.task_started(0, 1, f"all {last + 1} tasks at once")
