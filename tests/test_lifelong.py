@@ -172,7 +172,7 @@ def test_unknown_algorithm_and_options_are_clear_errors():
         algorithm_class("ewc")(profile("smoke"), 2, lamda=3)
 
 
-#: An ER run on the two tasks, as the resume tests start it (``--algo`` appended).
+#: A smoke run on the two tasks, as the resume tests start it (``--data``, ``--algo`` and ``--out`` appended).
 RESUMABLE = ["run", "--suite", SMALL_SUITE, "--tasks", f"{SMALL_TASK},{SMALL_TASK}", "--profile", "smoke",
              "--set", "train.epochs=1", "--set", "eval.episodes=1", "--set", "eval.max_steps=3",
              "--set", "eval.workers=1"]
@@ -274,6 +274,7 @@ def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
     assert after.train == before.train  # the epochs (and their timings) kept: not trained again
     assert after.evaluations[:len(before.evaluations)] == before.evaluations
     assert (after.finished_tasks, after.trained_tasks) == (2, 2)
+    assert after.joint == (algo == "multitask")  # stored: a user's module:Class reads as what it is
     assert "the rest of its row" in resumed.stdout
     _assert_same_run(uninterrupted(algo), cut)
 
