@@ -144,7 +144,7 @@ class RunResults:
         if data.get("format") != FORMAT:
             raise T2SError(f"{path} is not a t2s run's results file (format {FORMAT})")
         data.pop("format")
-        if "joint" not in data:  # written before t2s stored it: only built-in algorithms ran
+        if "joint" not in data:  # written before t2s stored it: read it as t2s did then, from the registry
             from t2s.lifelong.algorithms import ALGORITHMS
 
             data["joint"] = getattr(ALGORITHMS.get(data.get("algo")), "joint", False)
