@@ -167,7 +167,7 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
                 k = results.finished_tasks
                 if trained > k:
                     events.task_started(k, len(results.task_ids), f"{features[k].instruction} {RESUMED_ROW}")
-                    _evaluate_row(k, [k, *range(k)], algo, results, evaluator, out, events)
+                    _evaluate_row(k, _row(k), algo, results, evaluator, out, events)
                 for k in range(results.finished_tasks, len(results.task_ids)):
                     _learn_task(k, algo, results, features, config, evaluator, out, events)
     finally:
@@ -179,10 +179,11 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
                    config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
     """Multitask: one training stage on every task's windows, then every task evaluated."""
     last = len(results.task_ids) - 1
+    row = list(range(last + 1))
     if results.trained_tasks == last + 1:
         if results.finished_tasks < last + 1:
             events.task_started(0, 1, f"all {last + 1} tasks at once {RESUMED_ROW}")
-        _evaluate_row(last, list(range(last + 1)), algo, results, evaluator, out, events)
+        _evaluate_row(last, row, algo, results, evaluator, out, events)
         return
     events.task_started(0, 1, f"all {last + 1} tasks at once")
     torch.manual_seed(derived_seed(config.seed, 0))
@@ -190,7 +191,7 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
     everything = WindowDataset(features, config.policy.history, config.policy.chunk)
     stats = train_task(algo.policy, 0, everything, config.train, np.random.default_rng(derived_seed(config.seed, 0, 1)),
                        lambda s: events.epoch_done(0, s))
-    _finish_stage(last, list(range(last + 1)), [stats], algo, results, evaluator, out, events)
+    _finish_stage(last, row, [stats], algo, results, evaluator, out, events)
 
 
 def _finish_stage(k: int, evaluate: list[int], stats: list, algo: Algorithm, results: RunResults,
@@ -202,6 +203,11 @@ def _finish_stage(k: int, evaluate: list[int], stats: list, algo: Algorithm, res
     results.trained_tasks = k + 1
     results.save(out)
     _evaluate_row(k, evaluate, algo, results, evaluator, out, events)
+
+
+def _row(k: int) -> list[int]:
+    """The tasks of row k in evaluation order: k first, while its envs are still up."""
+    return [k, *range(k)]
 
 
 def _evaluate_row(k: int, evaluate: list[int], algo: Algorithm, results: RunResults, evaluator: Evaluator,
@@ -248,7 +254,7 @@ def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int
     if best["state"] is not None:
         algo.restore(best["state"])
     algo.end_task(k, current)
-    _finish_stage(k, [k, *range(k)], [stats], algo, results, evaluator, out, events)  # k's envs are up
+    _finish_stage(k, _row(k), [stats], algo, results, evaluator, out, events)
 
 
 def _load_checkpoint(path: Path) -> dict[str, Any]:
