@@ -218,6 +218,7 @@ def test_generate_killed_resumes_then_extends_and_reads_back(tmp_path: Path):
         assert len(f) == 2 and f.meta.made_by_t2s and f.meta.render_profile == "fast"
         assert f.image_size == (SIZE, SIZE)
         assert f.meta.language == "pick the alphabet soup and place it in the basket"  # the BDDL's words
+        assert f.meta.extras["t2s_action_noise"] == 0.0
         first = [f.read(i) for i in range(2)]
     for demo in first:
         assert demo.obs["agentview_rgb"].shape == (demo.num_samples, SIZE, SIZE, 3)
@@ -225,6 +226,7 @@ def test_generate_killed_resumes_then_extends_and_reads_back(tmp_path: Path):
         assert demo.dones[-1] == 1 and demo.dones.sum() == 1
     assert first[0].attrs["t2s_seed"] != first[1].attrs["t2s_seed"]
 
+    _as_made_before_action_noise(out, final)  # such a directory extends as plain demos
     report = generate(_request(out, 3))  # asking for more keeps the first two as they are
     assert (report.rendered, report.rollouts - report.failed_rollouts) == (1, 1)
     with DemoFile(final) as f:
@@ -234,6 +236,14 @@ def test_generate_killed_resumes_then_extends_and_reads_back(tmp_path: Path):
             np.testing.assert_array_equal(new.states, old.states)
             np.testing.assert_array_equal(new.obs["agentview_rgb"], old.obs["agentview_rgb"])
 
-    for spec in ({"render_profile": "upstream"}, {"seed": 1}):
+    for spec in ({"render_profile": "upstream"}, {"seed": 1}, {"action_noise": 0.1}):
         with pytest.raises(T2SError, match="never overwritten"):
             generate(_request(out, 3, **spec))
+
+
+def _as_made_before_action_noise(out: Path, final: Path) -> None:
+    """Drop the action-noise entries, as t2s wrote the manifest and files before they existed."""
+    manifest = json.loads((out / MANIFEST).read_text())
+    del manifest["action_noise"]
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    _edit(final, lambda f: f["data"].attrs.__delitem__("t2s_action_noise"))

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from t2s.envs.experts import make_expert, rollout_expert, sample_placement, settle
+from t2s.envs.experts import ARM_DIMS, make_expert, rollout_expert, sample_placement, settle
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.pick_place import pick_place_goal
 from t2s.envs.experts.scene import Scene
@@ -69,6 +69,26 @@ def test_rollout_is_deterministic_and_settled() -> None:
             start, end = model.get_joint_qvel_addr(obj.joints[-1])
             # objects have landed before recording starts
             assert np.abs(qvel[start:end]).max() < 0.05, name
+
+
+def test_action_noise_perturbs_the_arm_and_records_the_experts_own_actions() -> None:
+    """DART demos: the arm executes noisy actions, the labels stay the expert's corrections."""
+    with make_env("libero_object", 0, cameras=False) as env:
+        clean = rollout_expert(env, seed=3, max_steps=400)
+        noisy = rollout_expert(env, seed=3, max_steps=400, action_noise=0.1)
+        again = rollout_expert(env, seed=3, max_steps=400, action_noise=0.1)
+    assert clean.executed is None
+    assert noisy.success, noisy.failure_reason  # the closed-loop expert recovers from the noise
+    np.testing.assert_array_equal(noisy.states, again.states)  # the noise is seeded
+    np.testing.assert_array_equal(noisy.states[0], clean.states[0])  # same placement
+    assert np.abs(noisy.states[20] - clean.states[20]).max() > 1e-3, "the noise was not executed"
+    offset = noisy.executed - noisy.actions
+    np.testing.assert_array_equal(offset[:, 6], 0.0)  # the gripper command is never perturbed
+    unclipped = np.abs(noisy.executed[:, ARM_DIMS]) < 1.0
+    assert 0.08 < offset[:, ARM_DIMS][unclipped].std() < 0.12
+    # the labels are the expert's smooth servo output, not the executed jitter
+    jitter = lambda a: np.abs(np.diff(a[:, ARM_DIMS], axis=0)).mean()  # noqa: E731
+    assert jitter(noisy.actions) < 0.5 * jitter(noisy.executed)
 
 
 def test_unusable_placement_is_detected() -> None:

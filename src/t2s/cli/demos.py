@@ -28,6 +28,10 @@ def generate(
     render_profile: str = typer.Option("fast", "--render-profile", help="fast or upstream."),
     image_size: int = typer.Option(128, "--image-size", help="Camera images are N×N (LIBERO: 128)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed; each attempt's placement seed derives from it."),
+    action_noise: float = typer.Option(
+        0.0, "--action-noise", min=0.0,
+        help="DART: execute the expert's arm actions with Gaussian noise of this std (action units, "
+        "e.g. 0.1), recording its clean actions; demos then show corrections back to its path."),
 ) -> None:
     """Roll the scripted expert (no cameras), then render the recorded states; resumable."""
     from t2s.data.generate import DatasetSpec, GenerateRequest
@@ -40,7 +44,7 @@ def generate(
         task_ids=parse_task_ids(suite, tasks),
         demos_per_task=demos_per_task,
         out_dir=out,
-        spec=DatasetSpec(render_profile=render_profile, image_size=image_size, seed=seed),
+        spec=DatasetSpec(render_profile=render_profile, image_size=image_size, seed=seed, action_noise=action_noise),
         workers=workers,
     )
     report = run_generate(req)

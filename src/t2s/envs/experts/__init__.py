@@ -29,6 +29,10 @@ REACH = 0.95  # metres from the robot base (xy) a goal object must rest within
 MAX_FALL = 0.15  # metres below the robot's base (table height) a goal object may end
 MAX_RESAMPLES = 5
 DEFAULT_MAX_STEPS = 600
+#: The action dimensions ``action_noise`` perturbs: the arm's translation and rotation,
+#: never the gripper (a flipped open/close command is a different demo, not a nearby state).
+ARM_DIMS = slice(0, 6)
+NOISE_STREAM = 0xDA27  # second word of the noise generator's seed, apart from the placement's
 
 Script = Callable[[Scene, Servo], Plan]
 
@@ -151,7 +155,7 @@ def _proprio(obs: dict) -> dict[str, np.ndarray]:
 
 
 def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
-                   expert: Expert | None = None) -> ExpertEpisode:
+                   expert: Expert | None = None, action_noise: float = 0.0) -> ExpertEpisode:
     """One seeded expert episode from an env-sampled placement.
 
     The env is reset with ``seed``, objects settle under no-op actions *before* recording
@@ -159,6 +163,12 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
     success or ``max_steps``. A broken placement (see :func:`settle`) is replaced by one
     from a seed derived from ``seed``; the episode's ``seed`` is the one really used. If no
     usable placement turns up, the episode is an empty failure saying so.
+
+    ``action_noise`` > 0 executes each action with Gaussian noise of that std (action
+    units) on the arm dimensions but records the expert's own action (DART, Laskey et al.
+    2017): the expert is closed-loop, so the demos visit states a little off its path and
+    label them with the correction back to it, the states a cloned policy drifts into.
+    The noise is drawn from a generator seeded by the episode's seed.
     """
     seed, obs, usable = sample_placement(env, seed)
     if not usable:
@@ -170,7 +180,8 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
     expert = expert or make_expert(env)
     expert.begin()
     init_state = env.get_state()
-    states, actions, proprio = [], [], {k: [] for k in _proprio(obs)}
+    states, actions, executed, proprio = [], [], [], {k: [] for k in _proprio(obs)}
+    noise = np.random.default_rng([seed, NOISE_STREAM])
     success = False
     for _ in range(max_steps):
         action = expert.act()
@@ -178,7 +189,8 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
         for k, v in _proprio(obs).items():
             proprio[k].append(np.array(v, dtype=np.float64))
         actions.append(action)
-        obs, *_ = env.step(action)
+        executed.append(_perturb(action, noise, action_noise))
+        obs, *_ = env.step(executed[-1])
         success = env.success()
         if success:  # LIBERO's episodes end here too (done = success)
             break
@@ -190,7 +202,16 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
         success=success,
         proprio={k: np.array(v) for k, v in proprio.items()},
         failure_reason="" if success else _failure_reason(expert, max_steps),
+        executed=np.array(executed) if action_noise > 0 else None,
     )
+
+
+def _perturb(action: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
+    if std <= 0:
+        return action
+    noisy = action.copy()
+    noisy[ARM_DIMS] += rng.normal(0.0, std, size=noisy[ARM_DIMS].shape)
+    return np.clip(noisy, -1.0, 1.0)
 
 
 def _failure_reason(expert: Expert, max_steps: int) -> str:

@@ -13,6 +13,8 @@ class ExpertEpisode:
 
     ``states[t]`` is the flattened MuJoCo state *before* ``actions[t]`` is applied, so
     replaying ``states`` reproduces the observations the policy would have seen.
+    ``actions`` are the expert's choices; ``executed`` what was sent to the simulator, the
+    same unless the rollout perturbed them (see ``rollout_expert``'s ``action_noise``).
     ``proprio`` holds what the rollout observed at each state (keys as in LIBERO's
     obs group: joint_states, gripper_states, ee_pos; plus ee_quat, the eef quaternion, where
     LIBERO's ee_ori is axis-angle), used to check replays.
@@ -25,6 +27,7 @@ class ExpertEpisode:
     success: bool
     proprio: dict[str, np.ndarray] = field(default_factory=dict)
     failure_reason: str = ""
+    executed: np.ndarray | None = None  # (T, 7); None: the same as ``actions``
 
     @property
     def num_steps(self) -> int:
