@@ -136,6 +136,13 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     assert [r["episode"] for r in report["results"]] == [0, 1] and report["episodes"] == 2
     assert all(r["steps"] <= report["max_steps"] for r in report["results"])
     assert len({r["seed"] for r in report["results"]}) == 2
+    beyond = cli("eval", str(run), "--first-state", "49", "--episodes", "2")
+    assert beyond.returncode == 2 and "init states 49..50" in beyond.stderr
+    held_out = cli("eval", str(run), "--first-state", "1", "--episodes", "1", "--workers", "1")
+    assert held_out.returncode == 0, held_out.stderr
+    later = json.loads((run / "eval_states_1-1.json").read_text())
+    assert later["first_state"] == 1 and json.loads((run / "eval.json").read_text()) == report  # kept
+    assert later["results"] == report["results"][1:]  # init state 1 is the same episode either way
 
 
 @pytest.mark.slow

@@ -72,7 +72,10 @@ def evaluate(
     workers: int = typer.Option(None, "--workers", "-w", help="Env processes (default: the profile's)."),
     seed: int = typer.Option(None, "--seed", help="Evaluation seed (default: the run's)."),
     render_profile: str = typer.Option(None, "--render-profile", help="Must match the demos' (default: theirs)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing eval.json."),
+    first_state: int = typer.Option(
+        0, "--first-state", help="Start at this evaluation init state (e.g. 20 for a held-out check of "
+        "a setting chosen on 0-19); written to eval_states_K-M.json instead of eval.json."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing result file."),
     video: Path = typer.Option(None, "--video", help="Folder for one MP4 per episode (both cameras)."),
 ) -> None:
     """Roll the run's policy from the suite's evaluation init states and report the success rate."""
@@ -92,12 +95,12 @@ def evaluate(
         bar.set_postfix(success=f"{sum(wins)}/{len(wins)}")
         bar.update(1)
 
-    report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode, video)
+    report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode, video, first_state)
     bar.close()
     failures = [f"{r['episode']}: {r['failure']}" for r in report["results"] if not r["success"]]
     console.print(
         f"{report['suite']} task {report['task_id']}: {report['successes']}/{report['episodes']} "
-        f"({report['success_rate']:.0%}) in {report['eval_seconds']:.0f} s; written to {run / 'eval.json'}"
+        f"({report['success_rate']:.0%}) in {report['eval_seconds']:.0f} s; written to {report['file']}"
         + (f"\nfailed episodes: {', '.join(failures)}" if failures else "")
         + (f"\nvideos in {video}" if video is not None else "")
     )

@@ -6,6 +6,8 @@ A run directory holds everything one needs to trust and redo its numbers::
                      seed, versions and commit, per-epoch losses and wall times
     RUN/policy.pt    the trained policy (config and token selections inside)
     RUN/eval.json    every evaluation episode (init state, seed, success, steps, failure)
+    RUN/eval_states_K-M.json   the same for init states K..M when they do not start at 0:
+                     a held-out check of a setting chosen on states 0.. keeps that result
 
 The policy is a T2S policy planned for one task (its pools hold that task's tokens only),
 so what it learns here is exactly what the first task of a lifelong run learns; or, with
@@ -97,11 +99,16 @@ def read_run(run_dir: Path) -> dict[str, Any]:
         raise T2SError(f"{path} is damaged ({err}); train the run again") from None
 
 
+def eval_file(first_state: int, episodes: int) -> str:
+    return EVAL_FILE if first_state == 0 else f"eval_states_{first_state}-{first_state + episodes - 1}.json"
+
+
 def evaluate_single(
     run_dir: Path, episodes: int | None = None, workers: int | None = None, seed: int | None = None,
     overwrite: bool = False, on_episode: Callable | None = None, video: Path | None = None,
+    first_state: int = 0,
 ) -> dict[str, Any]:
-    """Roll the run's policy from the suite's evaluation init states 0..episodes-1.
+    """Roll the run's policy from the suite's evaluation init states first_state.. (``episodes`` of them).
 
     ``video``: a folder for one MP4 per episode (``t2s.envs.video``).
     """
@@ -112,14 +119,17 @@ def evaluate_single(
 
     run_dir = Path(run_dir)
     run = read_run(run_dir)
-    if (run_dir / EVAL_FILE).exists() and not overwrite:
-        raise T2SError(f"{run_dir / EVAL_FILE} exists; pass --overwrite to replace it")
     config = RunConfig.from_dict(run["config"])
     episodes = episodes or config.eval.episodes
     seed = config.seed if seed is None else seed
     init_states = evaluation_init_states(run["suite"], run["task_id"])
-    if not 1 <= episodes <= len(init_states):
-        raise T2SError(f"--episodes must lie in 1..{len(init_states)} (the suite's evaluation init states)")
+    if first_state < 0 or episodes < 1 or first_state + episodes > len(init_states):
+        raise T2SError(
+            f"--first-state {first_state} with --episodes {episodes} asks for init states {first_state}.."
+            f"{first_state + episodes - 1}, but the suite has 0..{len(init_states) - 1}: lower one of them")
+    out = run_dir / eval_file(first_state, episodes)
+    if out.exists() and not overwrite:
+        raise T2SError(f"{out} exists; pass --overwrite to replace it")
     policy = Policy.load(run_dir / POLICY_FILE)
     language = np.load(Path(run["features"]["path"]) / "language.npy")
     torch.manual_seed(seed)
@@ -135,14 +145,16 @@ def evaluate_single(
             on_episode(result)
 
     with EnvPool(spec, workers or config.eval.workers) as pool:
-        results = pool.evaluate(actor, init_states, range(episodes), config.eval.max_steps, seed, episode_done,
+        results = pool.evaluate(actor, init_states, range(first_state, first_state + episodes),
+                                config.eval.max_steps, seed, episode_done,
                                 recorder.frame if recorder is not None else None)
     successes = sum(r.success for r in results)
     report = {
-        "suite": run["suite"], "task_id": run["task_id"], "episodes": episodes, "successes": successes,
+        "suite": run["suite"], "task_id": run["task_id"], "episodes": episodes, "first_state": first_state,
+        "successes": successes,
         "success_rate": successes / episodes, "seed": seed, "max_steps": config.eval.max_steps,
         "render_profile": run["render_profile"], "eval_seconds": time.perf_counter() - start,
         "results": [r.to_dict() for r in results], **provenance(),
     }
-    write_text(run_dir / EVAL_FILE, json.dumps(report, indent=2) + "\n")
-    return report
+    write_text(out, json.dumps(report, indent=2) + "\n")
+    return {**report, "file": str(out)}
