@@ -32,8 +32,10 @@ def reproduce(
     demos_per_task: int = typer.Option(50, "--demos-per-task", "-n", help="Demos generated per task."),
     data_seed: int = typer.Option(0, "--data-seed", help="Seed of the generated demos."),
     image_size: int = typer.Option(128, "--image-size", help="Camera images are N×N (LIBERO: 128)."),
+    action_noise: float = typer.Option(0.0, "--action-noise", min=0.0,
+                                       help="DART demos (see `t2s demos generate --help`), e.g. 0.1."),
     workers: int = typer.Option(2, "--workers", "-w", help="Processes for generation."),
-    data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>)."),
+    data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>; data/demos_action_noise<STD>/<suite> with --action-noise)."),
     out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: runs/<suite>_<algo>_<profile>_s<seed>)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
@@ -50,13 +52,13 @@ def reproduce(
 
     check_suite(suite)
     order = task_order(suite, tasks, "default", 0)
-    data = data or Path("data/demos") / suite
+    data = data or Path("data/demos" + (f"_action_noise{action_noise:g}" if action_noise else "")) / suite
     out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
     config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
     stages = _Stages()
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
-        generate(GenerateRequest(suite, order, demos_per_task, data, DatasetSpec(image_size=image_size, seed=data_seed),
-                                 workers=workers))
+        spec = DatasetSpec(image_size=image_size, seed=data_seed, action_noise=action_noise)
+        generate(GenerateRequest(suite, order, demos_per_task, data, spec, workers=workers))
     with stages("2/4 features"):
         print_table([open_features(p) for p, _ in build_features(data)], "")
     with stages(f"3/4 {algo} run in {out}"):
