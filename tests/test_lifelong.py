@@ -294,4 +294,6 @@ def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tm
     assert again.returncode == 0, again.stderr
     other = cli(*args[:-1], "train.epochs=2")  # the same --out asked for other settings
     assert other.returncode != 0 and "train.epochs: 2 → 1" in other.stderr and "Traceback" not in other.stderr
+    dart = cli(*args, "--action-noise", "0.1")  # DART demos are another dataset: not into these demos' directory
+    assert dart.returncode == 2 and "action noise 0.1" in dart.stderr and "never overwritten" in dart.stderr
     assert RunResults.load(out).finished_tasks == 1
