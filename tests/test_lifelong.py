@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -18,8 +19,8 @@ from t2s import T2SError
 from t2s.data.features import build_features
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
-from t2s.lifelong.results import RunResults
-from t2s.lifelong.runner import RunRequest, checkpoint_path, start_run
+from t2s.lifelong.results import RESULTS_FILE, RunResults
+from t2s.lifelong.runner import RunRequest, checkpoint_path, resume_run, start_run
 
 #: Two "tasks" of the run: the same demos learnt twice (positions 0 and 1), so two real
 #: tasks' worth of protocol runs on one small dataset.
@@ -108,11 +109,21 @@ def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tm
     }
     assert "3 of 5 evaluations were copied" in copied.cost_note()
     assert copied.warnings[0].startswith("task 1 (") and "more than eval.max_steps=3" in copied.warnings[0]
+    _forget_warnings(tmp_path / "copied")  # as a run finished before warnings were recorded
+    assert resume_run(tmp_path / "copied").evaluations == copied.evaluations
+    assert RunResults.load(tmp_path / "copied").warnings == copied.warnings  # resuming it records them
     rolled = start_run(_configured(_request(data, tmp_path / "rolled", "t2s"), policy=mse,
                                    eval={"reuse_identical": False}))
     assert "copied" not in rolled.cost_note() and all(e.fingerprint for e in rolled.evaluations)
     assert [(_stage(e), e.fingerprint, e.episode_results) for e in copied.evaluations] == \
         [(_stage(e), e.fingerprint, e.episode_results) for e in rolled.evaluations]
+
+
+def _forget_warnings(out: Path) -> None:
+    path = out / RESULTS_FILE
+    stored = json.loads(path.read_text())
+    del stored["warnings"]
+    path.write_text(json.dumps(stored))
 
 
 @pytest.mark.parametrize("algo, head", [("sequential", "mse"), ("t2s", "gmm")])

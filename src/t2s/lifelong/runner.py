@@ -147,6 +147,7 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
     results.warnings = step_cap_warnings(features, config.eval.max_steps)
     for message in results.warnings:
         events.warned(message)
+    results.save(out)  # a finished run resumed gains what newer code records (warnings, resume commit)
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
     # Runs from before trained_tasks existed count only finished tasks.
