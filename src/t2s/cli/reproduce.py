@@ -35,7 +35,8 @@ def reproduce(
     action_noise: float = typer.Option(0.0, "--action-noise", min=0.0,
                                        help="DART demos (see `t2s demos generate --help`), e.g. 0.1."),
     workers: int = typer.Option(2, "--workers", "-w", help="Processes for generation."),
-    data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>; data/demos_action_noise<STD>/<suite> with --action-noise)."),
+    data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>; "
+                              "data/demos_action_noise<STD>/<suite> with --action-noise)."),
     out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: runs/<suite>_<algo>_<profile>_s<seed>)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),

@@ -123,7 +123,9 @@ def evaluate_single(
     episodes = episodes or config.eval.episodes
     seed = config.seed if seed is None else seed
     init_states = evaluation_init_states(run["suite"], run["task_id"])
-    if first_state < 0 or episodes < 1 or first_state + episodes > len(init_states):
+    if episodes < 1:
+        raise T2SError(f"--episodes must be at least 1, not {episodes}")
+    if first_state < 0 or first_state + episodes > len(init_states):
         raise T2SError(
             f"--first-state {first_state} with --episodes {episodes} asks for init states {first_state}.."
             f"{first_state + episodes - 1}, but the suite has 0..{len(init_states) - 1}: lower one of them")
