@@ -72,6 +72,11 @@ class DatasetSpec:
 LEGACY_SPEC = {"action_noise": 0.0}
 
 
+def _stored_spec(stored: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """The spec as a manifest (no prefix) or a file's attributes (``t2s_``) record it."""
+    return {f"{prefix}{k}": stored.get(f"{prefix}{k}", LEGACY_SPEC.get(k)) for k in asdict(DatasetSpec())}
+
+
 @dataclass(frozen=True)
 class GenerateRequest:
     suite: str
@@ -154,7 +159,7 @@ def _check_final(f: DemoFile, req: GenerateRequest) -> None:
     if not f.meta.made_by_t2s:
         raise T2SError(f"{f.path} was not made by t2s; refusing to add to it: choose another --out")
     want = {f"t2s_{k}": v for k, v in asdict(req.spec).items()}
-    have = {k: f.meta.extras.get(k, LEGACY_SPEC.get(k.removeprefix("t2s_"))) for k in want}
+    have = _stored_spec(f.meta.extras, "t2s_")
     if have != want:
         raise T2SError(
             f"{f.path} holds demos made with {_fmt_spec(have)} but you asked for {_fmt_spec(want)}; "
@@ -172,8 +177,7 @@ def _check_manifest(req: GenerateRequest) -> None:
     want = asdict(req.spec)
     if path.exists():
         try:
-            stored = json.loads(path.read_text(encoding="utf-8"))
-            have = {k: stored.get(k, LEGACY_SPEC.get(k)) for k in want}
+            have = _stored_spec(json.loads(path.read_text(encoding="utf-8")))
         except (json.JSONDecodeError, AttributeError) as err:
             raise T2SError(f"{path} is not valid JSON ({err}); delete it or choose another --out") from None
         if have != want:

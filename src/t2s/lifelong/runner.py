@@ -99,7 +99,6 @@ def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
         config=req.config.to_dict(), seed=req.config.seed, provenance=provenance(),
         data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options), joint=algo.joint,
     )
-    results.save(req.out)
     return _continue(Path(req.out), results, features, events, req.video)
 
 
@@ -147,7 +146,7 @@ def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures],
     results.warnings = step_cap_warnings(features, config.eval.max_steps)
     for message in results.warnings:
         events.warned(message)
-    results.save(out)  # a finished run resumed gains what newer code records (warnings, resume commit)
+    results.save(out)  # a new run's first file; a resumed one gains what newer code records (warnings, commit)
     algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
     algo.features = features
     # Runs from before trained_tasks existed count only finished tasks.
