@@ -1,4 +1,4 @@
-"""How well policy variants fit one task's demos: the normalisation Θ, heads, the Linear twin.
+"""How well policy variants fit one task's demos: the normalisation Θ, the pool, the Linear twin.
 
 Trains each variant for --epochs on the cached features of one task (laptop profile,
 batch 64, AdamW at --lr) and reports the per-dimension MSE of the greedy action chunks on
@@ -6,7 +6,7 @@ batch 64, AdamW at --lr) and reports the per-dimension MSE of the greedy action 
 This separates "cannot learn" from "learns but fails in closed loop". Closed-loop success
 is measured with `t2s train` + `t2s eval`. Writes benchmarks/results/policy_fit.md.
 
-Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos/libero_goal [--epochs 3]
+Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos_action_noise0.1/libero_goal --task 8 [--epochs 3]
 """
 
 from __future__ import annotations
@@ -26,18 +26,22 @@ from t2s.lifelong.trainer import train_task
 from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
 
 RESULTS = Path(__file__).resolve().parent / "results"
+#: name -> (architecture, policy overrides, tasks the T2S pools plan for). A pool planned
+#: for 10 tasks gives the first task the j tokens most similar to its instruction out of
+#: 10·j, as in a lifelong run; planned for 1 task, all of them (as `t2s train`).
 VARIANTS = {
-    "T2S, softmax (the paper's Θ), MSE": ("t2s", {"normalisation": "softmax"}),
-    "T2S, L2-norm + GeLU (Tokenformer's Θ), MSE": ("t2s", {"normalisation": "l2_gelu"}),
-    "T2S, L2-norm + GeLU, GMM head": ("t2s", {"normalisation": "l2_gelu", "head": "gmm"}),
-    "Linear twin, MSE": ("linear", {}),
+    "T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)": ("t2s", {"normalisation": "softmax"}, 1),
+    "T2S, L2-norm + GeLU (Tokenformer's other Θ)": ("t2s", {"normalisation": "l2_gelu"}, 1),
+    "T2S, softmax, first task of a pool planned for 10": ("t2s", {"normalisation": "softmax"}, 10),
+    "T2S, L2-norm + GeLU, first task of a pool planned for 10": ("t2s", {"normalisation": "l2_gelu"}, 10),
+    "Linear twin": ("linear", {}, 1),
 }
 
 
-def fit(features, kind: str, overrides: dict, epochs: int, lr: float) -> tuple[np.ndarray, float, float]:
+def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int, lr: float) -> tuple[np.ndarray, float, float]:
     config = PolicyConfig.profile("laptop", **overrides)
     torch.manual_seed(0)
-    policy = T2SPolicy(config, 1) if kind == "t2s" else LinearPolicy(config)
+    policy = T2SPolicy(config, num_tasks) if kind == "t2s" else LinearPolicy(config)
     policy.fit_proprio_normalisation(features.proprio)
     if kind == "t2s":
         policy.add_task(0, features.language)
@@ -67,15 +71,16 @@ def main() -> None:
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         "# Policy fit: greedy action MSE on training windows", "",
-        f"Data: {features.suite} task {features.task_id} ({len(features.lengths)} demos); laptop profile, "
+        f"Data: {features.suite} task {features.task_id} ({len(features.lengths)} demos); laptop profile (MSE head), "
         f"{args.epochs} epochs, lr {args.lr}, batch 64; load average {load}.",
-        f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} --epochs {args.epochs} --lr {args.lr}`", "",
+        f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} --task {features.task_id} "
+        f"--epochs {args.epochs} --lr {args.lr}`", "",
         "| variant | MSE x, y, z | MSE gripper | mean MSE (7 dims) | final loss | train s |", "|---|---|---|---|---|---|",
         f"| predicting the mean (action variance) | {', '.join(f'{v:.3f}' for v in variance[:3])} | "
         f"{variance[6]:.3f} | {variance.mean():.4f} | | |",
     ]
-    for name, (kind, overrides) in VARIANTS.items():
-        err, loss, seconds = fit(features, kind, overrides, args.epochs, args.lr)
+    for name, (kind, overrides, num_tasks) in VARIANTS.items():
+        err, loss, seconds = fit(features, kind, overrides, num_tasks, args.epochs, args.lr)
         lines.append(f"| {name} | {', '.join(f'{v:.3f}' for v in err[:3])} | {err[6]:.3f} | {err.mean():.4f} | "
                      f"{loss:.3f} | {seconds:.0f} |")
         print(lines[-1], flush=True)

@@ -74,6 +74,12 @@ def test_t2s_old_task_outputs_survive_the_run_bit_for_bit(data: Path, tmp_path: 
 def test_t2s_audits_its_invariant_and_the_audit_catches_a_change(data: Path, tmp_path: Path, monkeypatch):
     results = start_run(_request(data, tmp_path / "kept", "t2s"))
     assert results.extra["earlier_tasks_unchanged"] == {"1": True}
+    # Fresh tokens beside shared ones, per layer, before and after each task's training.
+    balance = results.extra["token_balance"]
+    first, second = balance["0"]["start"]["head_map"], balance["1"]["start"]["head_map"]
+    assert first["shared"] == 0 and first["fresh_weight_share"] == pytest.approx(1.0)
+    assert second["shared"] > 0 and 0.0 < second["fresh_weight_share"] < 1.0 and second["shared_key_norm"] > 0
+    assert balance["1"]["end"]["head_map"]["shared_key_norm"] == second["shared_key_norm"]  # frozen
 
     from t2s.lifelong.algorithms.t2s_algo import T2S
 
@@ -117,6 +123,22 @@ def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tm
     assert "copied" not in rolled.cost_note() and all(e.fingerprint for e in rolled.evaluations)
     assert [(_stage(e), e.fingerprint, e.episode_results) for e in copied.evaluations] == \
         [(_stage(e), e.fingerprint, e.episode_results) for e in rolled.evaluations]
+
+
+@pytest.mark.parametrize("select, kept", [("last", 2), ("libero", 0)])
+def test_a_task_ends_with_its_last_epoch_or_by_libero_rule_its_strictly_best(
+    data: Path, tmp_path: Path, select: str, kept: int
+):
+    """``last`` reports nothing selected on the reported states; ``libero`` evaluates from epoch 0
+    and keeps the strictly best: with every episode failing (3-step cap) that is the untrained
+    policy of epoch 0, whose evaluation the final one then repeats exactly (and copies)."""
+    request = _configured(_request(data, tmp_path / select, "t2s"), policy={"head": "mse"}, train={"epochs": 2},
+                          eval={"select": select})
+    results = start_run(replace(request, task_ids=[SMALL_TASK]))
+    epochs = [e.epoch for e in results.evaluations if e.epoch is not None]
+    assert epochs == ([0, 1, 2] if select == "libero" else [1, 2])
+    final = next(e for e in results.evaluations if e.epoch is None)
+    assert final.reused_from == {"after_task": 0, "epoch": kept}
 
 
 def _forget_warnings(out: Path) -> None:
@@ -294,8 +316,8 @@ def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
 def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tmp_path: Path):
     out = tmp_path / "run"
     args = ["reproduce", "--suite", SMALL_SUITE, "--tasks", str(SMALL_TASK), "--profile", "smoke",
-            "--demos-per-task", "2", "--image-size", str(SMALL_SIZE), "--data", str(data), "--out", str(out), "--set", "eval.episodes=1",
-            "--set", "eval.max_steps=3", "--set", "train.epochs=1"]
+            "--demos-per-task", "2", "--image-size", str(SMALL_SIZE), "--data", str(data), "--out", str(out),
+            "--action-noise", "0", "--set", "eval.episodes=1", "--set", "eval.max_steps=3", "--set", "train.epochs=1"]
     done = cli(*args)
     assert done.returncode == 0, done.stderr
     assert f"report: {out / 'report' / 'report.md'}" in done.stdout.replace("\n", "")
@@ -305,6 +327,7 @@ def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tm
     assert again.returncode == 0, again.stderr
     other = cli(*args[:-1], "train.epochs=2")  # the same --out asked for other settings
     assert other.returncode != 0 and "train.epochs: 2 → 1" in other.stderr and "Traceback" not in other.stderr
-    dart = cli(*args, "--action-noise", "0.1")  # DART demos are another dataset: not into these demos' directory
+    # The default is DART demos, another dataset: not into these plain demos' directory.
+    dart = cli(*[a for a in args if a not in ("--action-noise", "0")])
     assert dart.returncode == 2 and "action noise 0.1" in dart.stderr and "never overwritten" in dart.stderr
     assert RunResults.load(out).finished_tasks == 1

@@ -63,8 +63,9 @@ def outputs(policy: Policy, batch: dict[str, Tensor], task: int) -> dict[str, Te
 # ------------------------------------------------------------------ the invariant
 
 VARIANTS = [
-    dict(head="gmm"),
-    dict(head="mse"),
+    dict(head="gmm", normalisation="softmax"),
+    dict(head="mse", normalisation="l2_gelu"),
+    dict(head="mse", normalisation="softmax", chunk=3, dropout=0.1),
     dict(head="gmm", visual="map", chunk=3, normalisation="l2_gelu", dropout=0.1),
 ]
 
@@ -291,6 +292,25 @@ def test_the_loss_falls_when_overfitting_one_batch(kind, head):
         assert last < first - 1.0, losses
     else:
         assert last < 0.75 * first, losses
+
+
+@pytest.mark.parametrize("normalisation", ["softmax", "l2_gelu"])
+def test_either_theta_fits_a_fixed_batch_far_below_the_mean_predictor(normalisation):
+    """The laptop-sized T2S policy memorises 64 random windows with either Θ. A plain softmax
+    of the raw scores (near-uniform attention: every map the mean of its values) stayed at
+    the mean predictor's loss here."""
+    torch.manual_seed(0)
+    policy = T2SPolicy(PolicyConfig.profile("laptop", normalisation=normalisation, dropout=0.0), num_tasks=2)
+    policy.add_task(0, instructions(1, seed=9)[0])
+    batch = policy.dummy_batch(64, 1, seed=1)
+    mean_predictor = float(((batch["actions"] - batch["actions"].mean(0)) ** 2).mean())
+    optimizer = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-3)
+    for _ in range(150):
+        loss = policy.loss(batch, 0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert float(policy.loss(batch, 0).detach()) < 0.02 * mean_predictor
 
 
 def test_the_mask_leaves_padded_targets_out_of_the_loss():

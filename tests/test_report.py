@@ -75,3 +75,45 @@ def test_unfinished_runs_are_refused(tmp_path: Path):
     run.save(tmp_path / "half")
     with pytest.raises(T2SError, match="--resume"):
         write_report([tmp_path / "half"], tmp_path / "out")
+
+
+def test_report_json_records_every_run_with_every_diagonal_reading(tmp_path: Path):
+    import json
+
+    t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
+    seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
+    path = write_report([t2s, seq], tmp_path / "report")
+    text = path.read_text()
+    for diag in ("final", "epoch1", "libero"):
+        assert f"### Diagonal `{diag}`" in text
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    first, second = data["runs"]
+    assert (first["suite"], first["algorithm"], first["seed"], first["profile"], first["commit"]) == \
+        ("libero_goal", "t2s", 0, "smoke", "abc")
+    assert first["config"]["train"]["epochs"] == 2 and first["episodes_per_evaluation"] == 10
+    assert first["success_matrix"] == [[0.8, None], [0.8, 0.9]]
+    # final diagonal 0.8, 0.9; epoch-1 evaluations hold half of it (4/10, 4/10 rounded down from 4.5)
+    assert first["metrics"]["final"]["fwt"] == pytest.approx(0.85)
+    assert first["metrics"]["epoch1"]["fwt"] == pytest.approx((0.4 + 0.4) / 2)
+    assert first["metrics"]["epoch1"]["nbt"] == pytest.approx(0.4 - 0.8)
+    assert set(first["metrics"]["libero"]) == {"fwt", "nbt", "auc"}
+    # tokens: task 1 trains all 8 of its active tokens (of 16 in the pools), task 2 trains 4
+    tokens = first["trainable_tokens"]
+    assert [t["trainable_of_active"] for t in tokens["per_task"]] == [1.0, 0.5]
+    assert [t["trainable_of_pool"] for t in tokens["per_task"]] == [0.5, 0.25]
+    assert tokens["mean"] == {"trainable_of_active": 0.75, "trainable_of_pool": 0.375}
+    assert "| trained / active tokens % | 100.0 | 50.0 | 75.0 |" in text
+    assert "trainable_tokens" not in second and second["metrics"]["final"]["nbt"] == pytest.approx(0.8)
+
+
+def test_report_sets_each_maps_capacity_beside_the_twins(tmp_path: Path):
+    from t2s.lifelong.config import profile
+
+    run = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
+    stored = RunResults.load(run)
+    stored.config = {**profile("laptop").to_dict(), "eval": {**profile("laptop").to_dict()["eval"]}}
+    stored.save(run)
+    text = write_report([run], tmp_path / "report").read_text()
+    # laptop: q/k/v/out use 64 tokens for 128 → 128 (rank ≤ 64), the twin's Linear(128, 128) is full rank
+    assert "| transformer.blocks.0.attn.q | 128 → 128 | 64 | 16,384 | 64 | Linear | 16,512 | 128 |" in text
+    assert "| head_map | 128 → 56 | 512 | 94,208 | 56 | MLP(512) | 94,776 | 56 |" in text

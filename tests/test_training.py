@@ -15,7 +15,7 @@ from conftest import SMALL_SUITE, SMALL_TASK, video_frames
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import build_features, open_features
-from t2s.lifelong.config import profile
+from t2s.lifelong.config import RunConfig, profile
 from t2s.lifelong.trainer import train_task
 from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
 from t2s.models.policy import Policy
@@ -100,6 +100,17 @@ def test_training_lowers_the_loss_and_the_same_seed_gives_the_same_policy(featur
 def test_unknown_override_is_refused():
     with pytest.raises(T2SError, match="unknown train setting"):
         profile("smoke").with_overrides(train={"epoch": 3})
+
+
+def test_selection_rule_is_checked_and_an_old_best_epoch_run_is_not_continued_under_another_rule():
+    with pytest.raises(T2SError, match="select must be one of"):
+        profile("smoke").with_overrides(eval={"select": "best"})
+    stored = profile("smoke").to_dict()
+    del stored["eval"]["select"]
+    with pytest.raises(T2SError, match="kept each task's best epoch"):
+        RunConfig.from_dict({**stored, "eval": {**stored["eval"], "keep_best": True}})
+    plain = RunConfig.from_dict({**stored, "eval": {**stored["eval"], "keep_best": False}})
+    assert plain.eval.select == "last"
 
 
 def test_two_settings_after_one_set_get_a_hint(cli):

@@ -13,10 +13,10 @@ console = Console()
 def report(
     runs: list[Path] = typer.Argument(..., help="Run directories (results.json inside)."),
     out: Path = typer.Option(..., "--out", "-o", help="Directory for report.md and the PNGs."),
-    diag: str = typer.Option("final", "--diag", help="r[m][m]: final, epoch1 or libero."),
 ) -> None:
-    """Write report.md (FWT / NBT / AUC per suite and algorithm) and its plots."""
+    """Write report.md (FWT / NBT / AUC per suite and algorithm, under every diagonal reading),
+    report.json (every run's record) and the plots."""
     from t2s.report import write_report
 
-    path = write_report(runs, out, diag)
+    path = write_report(runs, out)
     console.print(f"report written to {path}")

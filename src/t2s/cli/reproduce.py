@@ -32,8 +32,8 @@ def reproduce(
     demos_per_task: int = typer.Option(50, "--demos-per-task", "-n", help="Demos generated per task."),
     data_seed: int = typer.Option(0, "--data-seed", help="Seed of the generated demos."),
     image_size: int = typer.Option(128, "--image-size", help="Camera images are N×N (LIBERO: 128)."),
-    action_noise: float = typer.Option(0.0, "--action-noise", min=0.0,
-                                       help="DART demos (see `t2s demos generate --help`), e.g. 0.1."),
+    action_noise: float = typer.Option(0.1, "--action-noise", min=0.0,
+                                       help="DART demos (see `t2s demos generate --help`); 0: plain expert demos."),
     workers: int = typer.Option(2, "--workers", "-w", help="Processes for generation."),
     data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>; "
                               "data/demos_action_noise<STD>/<suite> with --action-noise)."),

@@ -139,7 +139,10 @@ def print_summary(results, out: Path) -> None:
         console.print(f"mean success {100 * results.final_success():.1f}% (multitask: no transfer metrics); "
                       f"results in {out / 'results.json'}")
     elif matrix:
-        m = results.metrics()
-        nbt = "–" if m.nbt is None else f"{100 * m.nbt:.1f}"
-        console.print(f"FWT {100 * m.fwt:.1f}  NBT {nbt}  AUC {100 * m.auc:.1f} (diag: final); "
-                      f"results in {out / 'results.json'}")
+        from t2s.report.summary import metrics_by_diag
+
+        for diag, m in metrics_by_diag(results).items():
+            if m is not None:
+                nbt = "–" if m["nbt"] is None else f"{100 * m['nbt']:.1f}"
+                console.print(f"diagonal {diag:6s}  FWT {100 * m['fwt']:.1f}  NBT {nbt}  AUC {100 * m['auc']:.1f}")
+        console.print(f"results in {out / 'results.json'}")

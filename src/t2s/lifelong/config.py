@@ -8,7 +8,7 @@ config, so a result can always be traced to the exact settings that made it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Literal
 
 from t2s import T2SError
 from t2s.models.policy import PolicyConfig
@@ -32,6 +32,10 @@ class TrainConfig:
     proprio_noise: float = 0.0
 
 
+Selection = Literal["last", "libero"]
+SELECTIONS = ("last", "libero")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Rollouts in the simulator from the suite's evaluation init states."""
@@ -45,12 +49,22 @@ class EvalConfig:
     # a descheduled thread.
     threads: int = 1
     greedy: bool = False  # GMM: sample (LIBERO) or take the likeliest mode's mean
-    keep_best: bool = True  # reload the best evaluated checkpoint at the end of a task
+    # Which weights a task ends with. ``last``: those after its last epoch, so no reported
+    # number was chosen on the init states it is reported on (the in-training evaluations
+    # stay for the epoch-1 and LIBERO readings of the diagonal). ``libero``: LIBERO's own
+    # rule — evaluate from epoch 0 (before training) and reload the evaluation with the
+    # strictly best success, on the very states every row reports; for comparison with
+    # LIBERO's numbers, at one more evaluation per task.
+    select: Selection = "last"
     # Copy an evaluation whose policy fingerprint, task and settings equal an earlier one's
     # instead of rolling it out again (marked ``reused_from`` in results.json): the simulator
     # and the episode seeds are deterministic, so the rollouts would repeat exactly. Never
     # with a sampling head (its seed differs per evaluation) or while recording videos.
     reuse_identical: bool = True
+
+    def __post_init__(self) -> None:
+        if self.select not in SELECTIONS:
+            raise T2SError(f"EvalConfig.select must be one of {SELECTIONS}, got {self.select!r}")
 
 
 @dataclass(frozen=True)
@@ -66,6 +80,13 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        data = {**data, "eval": dict(data.get("eval", {}))}
+        if data["eval"].pop("keep_best", False):
+            raise T2SError(
+                "the stored run config has eval.keep_best: the run was started by a t2s that kept each task's "
+                "best epoch as evaluated on the reported init states; this version cannot continue it with that "
+                "rule (its results still read: t2s metrics / t2s report); start a new run"
+            )
         try:
             return cls(
                 profile=data["profile"], seed=data["seed"], policy=PolicyConfig(**data["policy"]),

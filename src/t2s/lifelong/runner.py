@@ -2,8 +2,8 @@
 
 For task k of M: the algorithm's set-up → ``epochs`` epochs on the task's cached features,
 evaluating the current task after epoch 1, every ``eval.every`` epochs and after the last
-→ reload the best evaluated epoch (``eval.keep_best``) → the algorithm's wrap-up → checkpoint
-→ evaluate every task seen so far (row k of the success matrix).
+(``eval.select="libero"``: also at epoch 0, and reload the best of these) → the algorithm's
+wrap-up → checkpoint → evaluate every task seen so far (row k of the success matrix).
 
 An evaluation that would repeat an earlier one exactly — the same policy fingerprint for the
 task (a T2S task after later tasks were learnt; a task's final evaluation, which reloaded
@@ -72,9 +72,10 @@ class Events:
 
 
 def eval_epochs(config: RunConfig) -> set[int]:
-    """After epoch 1, every ``every`` epochs and after the last."""
+    """After epoch 1, every ``every`` epochs and after the last; LIBERO's selection adds epoch 0."""
     epochs = config.train.epochs
-    return {1, epochs, *range(config.eval.every, epochs + 1, config.eval.every)}
+    first = {0} if config.eval.select == "libero" else set()
+    return {*first, 1, epochs, *range(config.eval.every, epochs + 1, config.eval.every)}
 
 
 def derived_seed(*parts: int) -> int:
@@ -237,17 +238,21 @@ def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int
     best: dict[str, Any] = {"rate": -1.0, "state": None}
     when = eval_epochs(config)
 
-    def after_epoch(stats: EpochStats) -> None:
-        events.epoch_done(k, stats)
-        if stats.epoch not in when:
-            return
-        evaluation = evaluator.run(algo, after_task=k, epoch=stats.epoch, task=k)
+    def evaluate(epoch: int) -> None:
+        evaluation = evaluator.run(algo, after_task=k, epoch=epoch, task=k)
         results.evaluations.append(evaluation)
         results.save(out)
         events.evaluated(evaluation)
-        if config.eval.keep_best and evaluation.rate > best["rate"]:
+        if config.eval.select == "libero" and evaluation.rate > best["rate"]:  # strictly better only
             best.update(rate=evaluation.rate, state=algo.snapshot())
 
+    def after_epoch(stats: EpochStats) -> None:
+        events.epoch_done(k, stats)
+        if stats.epoch in when:
+            evaluate(stats.epoch)
+
+    if 0 in when:
+        evaluate(0)
     stats = train_task(algo.policy, k, algo.training_data(k, current), config.train,
                        np.random.default_rng(derived_seed(config.seed, k, 1)), after_epoch, algo.extra_loss(k),
                        algo.after_step)

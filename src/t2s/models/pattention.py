@@ -42,15 +42,23 @@ GUIDANCES = ("language", "task_id", "naive")
 # Fields that only shape the initial values; every value they produce is in the state dict,
 # so a checkpoint loads into a layer whose config differs only in these.
 INIT_ONLY_FIELDS = ("n_layers", "model_dim", "seed")
+# Tokenformer's key init, for both forms of Θ. The softmax form divides the scores by their
+# standard deviation at initialisation on unit-variance inputs (KEY_STD·√d_in), so attention
+# starts far from uniform; the scale sits in the forward pass, where Adam's steps on the
+# keys (which do not shrink with the keys) move the scores as fast as in the l2_gelu form.
+KEY_STD = 0.02
 
 
 @dataclass(frozen=True)
 class PattentionConfig:
     """One Pattention layer and its token pool.
 
-    ``normalisation``: Θ. ``softmax`` is the T2S paper's (applied to the raw scores, no
-    1/√d); ``l2_gelu`` is Tokenformer's GeLU(√j · A / max(‖A‖₂, eps)) over each row of
-    scores, j the number of tokens used in the call.
+    ``normalisation``: Θ over each row of scores A = X Kᵀ, j the number of tokens in the call.
+    ``softmax`` is the T2S paper's Θ (its Eq. 1) in the form Tokenformer's code gives it
+    (``nonlinear_norm_func``, softmax branch: exp(A) / ‖exp(A)‖₁ · n, i.e. j·softmax) of the
+    scores scaled by 1/(0.02·√d_in) (``KEY_STD``): a plain softmax of the raw scores starts
+    at uniform attention, every map the mean of its values whatever the input, and never
+    leaves it. ``l2_gelu`` is Tokenformer's other form, GeLU(√j · A / max(‖A‖₂, eps)).
     ``guidance``: how a task picks its j tokens. ``language``: the paper's Top-K by cosine
     with the instruction embedding; ``task_id``: the same rule with a seeded random
     embedding per task id (ablation); ``naive``: task k gets tokens [k·j, (k+1)·j), nothing
@@ -58,7 +66,8 @@ class PattentionConfig:
     ``mu``: at most ⌊mu·j⌋ of a task's j tokens are shared with earlier tasks (mu = 1 can
     leave a task with no fresh token to train). The default 0.5 is ours; the paper sweeps it.
     ``n_layers`` and ``model_dim`` (default d_in) size Tokenformer's value init
-    N(0, std = 2 / (n_layers·√model_dim)); keys are N(0, std = 0.02).
+    N(0, std = 2 / (n_layers·√model_dim)), divided by √j for softmax (j·softmax starts near the
+    sum of the j values); keys are N(0, 0.02).
     ``seed`` fixes the language projection (embed_dim → d_in) and the task-id embeddings.
     """
 
@@ -124,7 +133,9 @@ class Pattention(nn.Module):
         self.config = config
         c = config
         value_std = 2.0 / (c.n_layers * math.sqrt(c.model_dim or c.d_in))
-        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * 0.02)
+        if c.normalisation == "softmax":
+            value_std /= math.sqrt(c.tokens_per_task)
+        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * KEY_STD)
         self.register_buffer("fresh_values", torch.randn(c.n_tokens, c.d_out) * value_std)
         generator = torch.Generator().manual_seed(c.seed)
         self.register_buffer("projection", torch.randn(c.embed_dim, c.d_in, generator=generator))
@@ -152,13 +163,15 @@ class Pattention(nn.Module):
     def forward(self, x: Tensor, task: int) -> Tensor:
         """Pattention of ``x (..., d_in)`` with task ``task``'s stored selection."""
         keys, values = self.task_tokens(task)
-        scores = x @ keys.T
+        return self.theta(x @ keys.T) @ values
+
+    def theta(self, scores: Tensor) -> Tensor:
+        """Θ over the last axis of ``scores (..., j)`` (``PattentionConfig.normalisation``)."""
+        j = scores.shape[-1]
         if self.config.normalisation == "softmax":
-            weights = scores.softmax(dim=-1)
-        else:
-            norm = torch.linalg.vector_norm(scores, dim=-1, keepdim=True).clamp_min(self.config.eps)
-            weights = F.gelu(scores * (math.sqrt(keys.shape[0]) / norm))
-        return weights @ values
+            return (scores * (1.0 / (KEY_STD * math.sqrt(self.config.d_in)))).softmax(dim=-1) * j
+        norm = torch.linalg.vector_norm(scores, dim=-1, keepdim=True).clamp_min(self.config.eps)
+        return F.gelu(scores * (math.sqrt(j) / norm))
 
     def task_tokens(self, task: int) -> tuple[Tensor, Tensor]:
         """The task's j key and value tokens: its own block live, shared ones detached."""
@@ -283,6 +296,23 @@ class Pattention(nn.Module):
             keys[self.owner == task] = self.key_blocks[task]
             values[self.owner == task] = self.value_blocks[task]
         return keys, values
+
+    @torch.no_grad()
+    def balance(self, x: Tensor, task: int) -> dict[str, float]:
+        """How the task's fresh (specific) tokens stand beside its shared ones on inputs ``x``.
+
+        Fresh keys start at the init scale while shared ones have grown in training, so a
+        normalised Θ may mute the fresh tokens: mean key norms per side, and each side's
+        share of Θ's total weight (absolute, for GeLU's signed weights).
+        """
+        keys, _ = self.task_tokens(task)
+        fresh = self.key_blocks[task].shape[0]  # task_tokens puts the task's own block first
+        weights = self.theta(x @ keys.T).abs().flatten(0, -2).sum(0)
+        norms = keys.norm(dim=1)
+        shared = keys.shape[0] - fresh
+        return {"fresh": fresh, "shared": shared, "fresh_key_norm": float(norms[:fresh].mean()) if fresh else 0.0,
+                "shared_key_norm": float(norms[fresh:].mean()) if shared else 0.0,
+                "fresh_weight_share": float(weights[:fresh].sum() / weights.sum().clamp_min(1e-12))}
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Exactly what training the current task may change: its specific key and value tokens."""

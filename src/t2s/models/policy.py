@@ -68,9 +68,9 @@ class PolicyConfig:
     with temporal ensembling much better for frozen features). ``ensemble_decay``: ACT's m,
     weights exp(−m·i) with i = 0 the oldest prediction; 0 is the plain average of §9.
     ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
-    ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax: a
-    fully tokenized policy with softmax pools did not learn at all (its pools start near
-    uniform attention, so every map is near constant; benchmarks/results/policy_fit.md).
+    ``normalisation`` defaults to Tokenformer's L2-norm + GeLU until the closed-loop
+    comparison with the paper's softmax (``PattentionConfig``) is in
+    (benchmarks/results/theta.md); both learn.
     ``seed`` fixes the initial values (and the pools' fixed language projections).
     """
 
@@ -402,6 +402,20 @@ class T2SPolicy(Policy):
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Exactly what training the current task may change: its specific tokens in every layer."""
         return pools.trainable_parameters(self)
+
+    @torch.no_grad()
+    def token_balance(self, batch: Mapping[str, Tensor], task: int) -> dict[str, dict[str, float]]:
+        """Per layer, the task's fresh tokens beside its shared ones on this batch (``Pattention.balance``)."""
+        inputs: dict[str, Tensor] = {}
+        hooks = [layer.register_forward_pre_hook(lambda m, args, name=name: inputs.__setitem__(name, args[0]))
+                 for name, layer in pools.pattention_layers(self).items()]
+        try:
+            with _eval_mode(self):
+                self(batch, task)
+        finally:
+            for hook in hooks:
+                hook.remove()
+        return {name: layer.balance(inputs[name], task) for name, layer in pools.pattention_layers(self).items()}
 
     def token_report(self) -> dict[int, dict[str, TaskTokens]]:
         """Per task (in the order added) and layer name: shared, specific, trainable fractions."""

@@ -9,8 +9,10 @@ from pathlib import Path
 
 from t2s import T2SError
 from t2s.files import write_text
+from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RunResults
 from t2s.report import plots
+from t2s.report.summary import DIAG_MEANINGS, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
 
@@ -29,7 +31,10 @@ def _mean_se(values: list[float | None]) -> str:
 def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
     if run.joint:
         return run.final_success(), None, None
-    m = run.metrics(diag)
+    try:
+        m = run.metrics(diag)
+    except T2SError:  # a run without the evaluations this reading needs
+        return None, None, None
     return m.fwt, m.nbt, m.auc
 
 
@@ -62,6 +67,39 @@ def _matrix_md(run: RunResults) -> str:
     return "\n".join(lines)
 
 
+def _tokens_md(run: RunResults) -> list[str]:
+    """T2S: how much of each task's network it trained, beside the paper's claim."""
+    tokens = trainable_tokens(run)
+    if tokens is None:
+        return []
+    per_task = tokens["per_task"]
+    header = "| task | " + " | ".join(str(t["task"] + 1) for t in per_task) + " | mean | paper |"
+    lines = [header, "|---|" + "---|" * (len(per_task) + 2)]
+    for key, label in (("trainable_of_active", "trained / active tokens %"), ("trainable_of_pool", "trained / pool %")):
+        cells = [f"{100 * t[key]:.1f}" for t in per_task]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {100 * tokens['mean'][key]:.1f} | "
+                     f"{100 * tokens['paper_mean']:.0f} (unspecified which) |")
+    return ["Trainable tokens per task, summed over all Pattention layers:", "", *lines, ""]
+
+
+def capacity_md(policy: dict) -> list[str]:
+    """Per map: one T2S task's tokens, active parameters and rank bound beside the twin's."""
+    from t2s.models.capacity import capacity
+    from t2s.models.policy import PolicyConfig
+
+    try:
+        rows = capacity(PolicyConfig(**policy))
+    except (TypeError, T2SError):  # a config of another t2s version
+        return []
+    lines = ["| map | d_in → d_out | T2S tokens j | T2S active params | T2S rank ≤ | twin | twin params | twin rank |",
+             "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.name} | {r.d_in} → {r.d_out} | {r.t2s_tokens} | {r.t2s_parameters:,} | {r.t2s_rank} | "
+              f"{r.twin_kind} | {r.twin_parameters:,} | {r.twin_rank} |" for r in rows]
+    lines.append(f"| all | | {sum(r.t2s_tokens for r in rows)} | {sum(r.t2s_parameters for r in rows):,} | | | "
+                 f"{sum(r.twin_parameters for r in rows):,} | |")
+    return lines
+
+
 def _invariant_md(run: RunResults) -> list[str]:
     """T2S's own audit: were the earlier tasks' outputs bit-identical after each new task?"""
     audit = run.extra.get("earlier_tasks_unchanged")
@@ -77,8 +115,8 @@ def _invariant_md(run: RunResults) -> list[str]:
             "float rounding in batched acting), not from forgetting.", ""]
 
 
-def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
-    """Write ``out/report.md`` and the plots of every run; returns the report's path."""
+def write_report(run_dirs: list[Path], out: Path) -> Path:
+    """Write ``out/report.md``, ``out/report.json`` and the plots of every run; returns the report's path."""
     if not run_dirs:
         raise T2SError("give at least one run directory")
     runs = [RunResults.load(d) for d in run_dirs]
@@ -89,11 +127,13 @@ def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
     out.mkdir(parents=True, exist_ok=True)
     parts = [
         "# t2s report", "",
-        f"Success rates in %. Diagonal r[m][m] read as `{diag}` (`t2s metrics --diag`); NBT averages "
-        "tasks 1..M−1; mean ± standard error where several runs share suite and algorithm. "
+        "Success rates in %. FWT, NBT and AUC under each reading of the diagonal r[m][m] (`t2s metrics "
+        "--diag`); the off-diagonal entries are always the evaluations after each task was finished. NBT "
+        "averages tasks 1..M−1; mean ± standard error where several runs share suite and algorithm. "
         "Multitask rows give the mean final success in the FWT column (no transfer metrics).", "",
-        table_one(runs, diag), "",
     ]
+    for diag in DIAGS:
+        parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(runs, diag), ""]
     for i, (run_dir, run) in enumerate(zip(run_dirs, runs)):
         name = f"{i + 1:02d}_{run.suite}_{run.algo}_seed{run.seed}"
         figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
@@ -105,14 +145,37 @@ def write_report(run_dirs: list[Path], out: Path, diag: str = "final") -> Path:
             f"## {run.algo} on {run.suite}, seed {run.seed}", "",
             f"Run `{run_dir}`; profile `{config['profile']}`, {config['train']['epochs']} epochs, "
             f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
+            f"each task ended with {_selection(config)}; "
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
             *[f"**Warning**: {message}." for message in run.warnings], *([""] if run.warnings else []),
             _matrix_md(run), "",
+            *_tokens_md(run),
             *_invariant_md(run),
             run.cost_note(), "",
             *[f"![{f.stem}]({f.name})" for f in figures], "",
         ]
+    policies = {json.dumps(r.config.get("policy"), sort_keys=True) for r in runs if r.config.get("policy")}
+    for policy in sorted(policies):
+        table = capacity_md(json.loads(policy))
+        if table:
+            parts += ["## Capacity of one task's network, per map", "",
+                      "T2S: a task's j tokens (key + value each) are its active parameters; its output lies in "
+                      "the span of its j value tokens. The `nn.Linear` twin of the baselines, same sizes. Policy "
+                      f"config `{policy}`.", "", *table, ""]
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
-    write_text(out / "report.json", json.dumps({"runs": [str(d) for d in run_dirs], "diag": diag}, indent=2) + "\n")
+    records = [run_record(d, r) for d, r in zip(run_dirs, runs)]
+    write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS}, indent=1) + "\n")
     return path
+
+
+def _selection(config: dict) -> str:
+    select = config["eval"].get("select")
+    if select == "last":
+        return "its last epoch's weights (`eval.select=last`: no number selected on the states it is reported on)"
+    if select == "libero":
+        return ("the best of its in-training evaluations from epoch 0 on (`eval.select=libero`, LIBERO's rule: "
+                "selected on the very init states it is reported on)")
+    if config["eval"].get("keep_best"):
+        return "the best of its in-training evaluations (older t2s, `eval.keep_best`: selected on the reported states)"
+    return "its last epoch's weights"

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -31,6 +32,8 @@ class T2S(Algorithm):
         super().__init__(config, num_tasks, **options)
         #: Task k ≥ 1 -> whether every earlier task's outputs survived learning k bit for bit.
         self.unchanged: dict[int, bool] = {}
+        #: Task k -> {"start"|"end": per-layer fresh vs shared tokens on the task's own windows}.
+        self.balance: dict[int, dict[str, Any]] = {}
         self._before: list[dict[str, Tensor]] = []
 
     def make_policy(self) -> Policy:
@@ -49,8 +52,10 @@ class T2S(Algorithm):
     def start_task(self, k: int, features: TaskFeatures) -> None:
         self._before = self._earlier_outputs(k)
         self.policy.add_task(k, features.language)
+        self.balance[k] = {"start": self._balance(k, features)}
 
     def end_task(self, k: int, data: WindowDataset) -> None:
+        self.balance[k]["end"] = self._balance(k, self.features[k])
         if k:
             after = self._earlier_outputs(k)
             self.unchanged[k] = all(torch.equal(b[key], a[key]) for b, a in zip(self._before, after) for key in b)
@@ -69,17 +74,25 @@ class T2S(Algorithm):
         self.policy.train(training)
         return outputs
 
+    def _balance(self, k: int, features: TaskFeatures) -> dict[str, dict[str, float]]:
+        """Fresh vs shared tokens on the task's first windows (a fixed probe of real features)."""
+        windows = WindowDataset({k: features}, self.config.policy.history, self.config.policy.chunk)
+        probe = windows.gather(np.linspace(0, len(windows) - 1, min(32, len(windows))).astype(int))
+        return self.policy.token_balance(probe, k)
+
     def _language(self, j: int) -> Tensor:
         return torch.as_tensor(self.features[j].language, dtype=torch.float32)[None]
 
     def report(self) -> dict[str, Any]:
         return {"tokens": {str(task): {layer: vars(row) for layer, row in layers.items()}
                            for task, layers in self.policy.token_report().items()},
-                "earlier_tasks_unchanged": {str(k): v for k, v in self.unchanged.items()}}
+                "earlier_tasks_unchanged": {str(k): v for k, v in self.unchanged.items()},
+                "token_balance": {str(k): v for k, v in self.balance.items()}}
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "unchanged": dict(self.unchanged)}
+        return {**super().state_dict(), "unchanged": dict(self.unchanged), "balance": dict(self.balance)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.unchanged = dict(state.get("unchanged", {}))
+        self.balance = dict(state.get("balance", {}))

@@ -1,0 +1,82 @@
+"""What ``report.json`` says of each run: identity, matrix and every reading of its metrics.
+
+One record per run, plain JSON, so a sweep, a notebook or another paper's table can read
+the numbers without this package: suite, algorithm, seed, profile, commit, the resolved
+config, the success matrix (fractions), episodes per evaluation, FWT / NBT / AUC under each
+diagonal reading, and for T2S the trainable share of its tokens.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from t2s import T2SError
+from t2s.lifelong.metrics import DIAGS
+from t2s.lifelong.results import RunResults
+
+#: What each diagonal reading of r[m][m] means (``t2s metrics --diag``).
+DIAG_MEANINGS = {
+    "final": "the evaluation after the task was finished, with the weights it ended with (eval.select)",
+    "epoch1": "the evaluation after the task's first epoch: the T2S paper's FWT",
+    "libero": "the mean of the task's in-training evaluations, each after the best counted at the best: LIBERO's",
+}
+#: The T2S paper's claim, for the report to set beside ours.
+PAPER_TRAINABLE_TOKENS = 0.08
+
+
+def metrics_by_diag(run: RunResults) -> dict[str, dict[str, float | None] | None]:
+    """{diag: {fwt, nbt, auc}} as fractions; None where a run cannot give that reading."""
+    out: dict[str, dict[str, float | None] | None] = {}
+    for diag in DIAGS:
+        try:
+            m = run.metrics(diag)
+        except T2SError:
+            out[diag] = None
+            continue
+        out[diag] = {"fwt": m.fwt, "nbt": m.nbt, "auc": m.auc}
+    return out
+
+
+def trainable_tokens(run: RunResults) -> dict[str, Any] | None:
+    """Per task, trained (specific) tokens over all layers as a share of the task's active
+    tokens and of the pools; and their means over tasks. None for runs without token pools.
+
+    From the per-layer accounting T2S stores: a task's active tokens j = shared + specific,
+    and a layer's pool n = specific / pool_fraction of any task that trains some.
+    """
+    tokens = run.extra.get("tokens")
+    if not tokens:
+        return None
+    pools: dict[str, float] = {}
+    for layers in tokens.values():
+        for name, row in layers.items():
+            if row["specific"] and name not in pools:
+                pools[name] = row["specific"] / row["pool_fraction"]
+    per_task = []
+    for task in sorted(tokens, key=int):
+        layers = tokens[task]
+        specific = sum(row["specific"] for row in layers.values())
+        active = sum(row["specific"] + row["shared"] for row in layers.values())
+        pool = sum(pools[name] for name in layers)
+        per_task.append({"task": int(task), "trainable_of_active": specific / active,
+                         "trainable_of_pool": specific / pool})
+    mean = {key: sum(t[key] for t in per_task) / len(per_task) for key in ("trainable_of_active", "trainable_of_pool")}
+    return {"per_task": per_task, "mean": mean, "paper_mean": PAPER_TRAINABLE_TOKENS}
+
+
+def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
+    """The report.json entry of one finished run."""
+    config = run.config
+    record = {
+        "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "seed": run.seed,
+        "profile": config.get("profile"), "commit": run.provenance.get("git_commit"), "config": config,
+        "task_ids": run.task_ids, "success_matrix": run.matrix(),
+        "episodes_per_evaluation": config.get("eval", {}).get("episodes"),
+        "metrics": None if run.joint else metrics_by_diag(run),
+        "mean_final_success": run.final_success(),
+    }
+    tokens = trainable_tokens(run)
+    if tokens is not None:
+        record["trainable_tokens"] = tokens
+    return record
