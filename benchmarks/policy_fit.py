@@ -47,14 +47,22 @@ def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int, lr: f
         policy.add_task(0, features.language)
     data = WindowDataset({0: features}, config.history, config.chunk)
     start = time.perf_counter()
-    stats = train_task(policy, 0, data, TrainConfig(epochs=epochs, lr=lr, lr_min=lr / 10, batch_size=64),
-                       np.random.default_rng(0))
-    batch = data.gather(np.random.default_rng(1).choice(len(data), 512, replace=False))
+    stats = train_task(policy, 0, data, fit_config(epochs, lr), np.random.default_rng(0))
+    return greedy_mse(policy, data, 0), stats[-1].loss, time.perf_counter() - start
+
+
+def fit_config(epochs: int, lr: float) -> TrainConfig:
+    """Plain behaviour cloning: batch 64, cosine to lr/10, no input noise."""
+    return TrainConfig(epochs=epochs, lr=lr, lr_min=lr / 10, batch_size=64)
+
+
+def greedy_mse(policy, data: WindowDataset, task: int) -> np.ndarray:
+    """Per action dimension, the greedy chunk's squared error on 512 fixed training windows."""
+    batch = data.gather(np.random.default_rng(1).choice(len(data), min(512, len(data)), replace=False))
     policy.eval()
     with torch.no_grad():
-        pred = policy.head.predict(policy(batch, 0), greedy=True)
-    err = ((pred - batch["actions"]) ** 2)[batch["mask"]].mean(0).numpy()
-    return err, stats[-1].loss, time.perf_counter() - start
+        pred = policy.head.predict(policy(batch, task), greedy=True)
+    return ((pred - batch["actions"]) ** 2)[batch["mask"]].mean(0).numpy()
 
 
 def main() -> None:

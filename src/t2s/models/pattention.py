@@ -147,6 +147,7 @@ class Pattention(nn.Module):
         self.key_blocks = nn.ParameterList(self._empty_blocks(c.d_in))
         self.value_blocks = nn.ParameterList(self._empty_blocks(c.d_out))
         self._groups: dict[tuple[int, torch.device], list[tuple[int, Tensor]]] = {}
+        self._gathered: dict[int, tuple[tuple, tuple[Tensor, Tensor]]] = {}  # task_tokens without autograd
 
     def extra_repr(self) -> str:
         c = self.config
@@ -174,15 +175,29 @@ class Pattention(nn.Module):
         return F.gelu(scores * (math.sqrt(j) / norm))
 
     def task_tokens(self, task: int) -> tuple[Tensor, Tensor]:
-        """The task's j key and value tokens: its own block live, shared ones detached."""
+        """The task's j key and value tokens: its own block live, shared ones detached.
+
+        Without autograd (acting, evaluation) the gathered tokens are kept and reused until
+        one of the blocks they come from is replaced, moved or changed in place (its storage
+        and version counter: an optimiser step, a checkpoint load, ``.to``), so an evaluation
+        gathers them once.
+        """
         shared = self._shared_groups(task)
+        if not shared:
+            return self.key_blocks[task], self.value_blocks[task]
+        stamp = tuple((id(p), p.data_ptr(), p._version) for b in (task, *(b for b, _ in shared))
+                      for p in (self.key_blocks[b], self.value_blocks[b]))
+        cached = self._gathered.get(task)
+        if cached is not None and cached[0] == stamp and not torch.is_grad_enabled():
+            return cached[1]
         keys, values = [self.key_blocks[task]], [self.value_blocks[task]]
         for block, rows in shared:
             keys.append(self.key_blocks[block].index_select(0, rows).detach())
             values.append(self.value_blocks[block].index_select(0, rows).detach())
-        if len(keys) == 1:
-            return keys[0], values[0]
-        return torch.cat(keys), torch.cat(values)
+        tokens = torch.cat(keys), torch.cat(values)
+        if not torch.is_grad_enabled():
+            self._gathered[task] = (stamp, tokens)
+        return tokens
 
     def _shared_groups(self, task: int) -> list[tuple[int, Tensor]]:
         """(owner block, rows in it) of the task's shared tokens; cached per device."""

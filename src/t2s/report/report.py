@@ -82,7 +82,7 @@ def _tokens_md(run: RunResults) -> list[str]:
     return ["Trainable tokens per task, summed over all Pattention layers:", "", *lines, ""]
 
 
-def capacity_md(policy: dict) -> list[str]:
+def _capacity_md(policy: dict) -> list[str]:
     """Per map: one T2S task's tokens, active parameters and rank bound beside the twin's."""
     from t2s.models.capacity import capacity
     from t2s.models.policy import PolicyConfig
@@ -156,7 +156,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         ]
     policies = {json.dumps(r.config.get("policy"), sort_keys=True) for r in runs if r.config.get("policy")}
     for policy in sorted(policies):
-        table = capacity_md(json.loads(policy))
+        table = _capacity_md(json.loads(policy))
         if table:
             parts += ["## Capacity of one task's network, per map", "",
                       "T2S: a task's j tokens (key + value each) are its active parameters; its output lies in "
