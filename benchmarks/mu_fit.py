@@ -20,14 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from policy_fit import fit_config, greedy_mse
+from policy_fit import fit_config, greedy_mse, write_results
 
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import load_features
 from t2s.lifelong.trainer import train_task
 from t2s.models import PolicyConfig, T2SPolicy
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def fresh_share(policy: T2SPolicy, data: WindowDataset, task: int) -> float:
@@ -86,9 +84,7 @@ def main() -> None:
         lines.append(f"| {mu:g} | " + " | ".join(f"{100 * trained:.0f} %; {100 * a:.0f} → {100 * b:.0f} %; MSE {mse:.4f}"
                                                 for trained, a, b, mse in rows) + " |")
         print(lines[-1], flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "mu_fit.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results("mu_fit.md", lines)
 
 
 if __name__ == "__main__":

@@ -92,8 +92,12 @@ def main() -> None:
         lines.append(f"| {name} | {', '.join(f'{v:.3f}' for v in err[:3])} | {err[6]:.3f} | {err.mean():.4f} | "
                      f"{loss:.3f} | {seconds:.0f} |")
         print(lines[-1], flush=True)
+    write_results("policy_fit.md", lines)
+
+
+def write_results(name: str, lines: list[str]) -> None:
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "policy_fit.md").write_text("\n".join(lines) + "\n")
+    (RESULTS / name).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
