@@ -141,6 +141,26 @@ def test_a_task_ends_with_its_last_epoch_or_by_libero_rule_its_strictly_best(
     assert final.reused_from == {"after_task": 0, "epoch": kept}
 
 
+@pytest.mark.parametrize("algo, architecture", [("t2s", "t2s"), ("sequential", "linear")])
+def test_t2s_train_trains_what_task_0_of_a_one_task_run_trains(data: Path, tmp_path: Path, algo: str,
+                                                               architecture: str):
+    """The same seeds: dropout and input noise draw from torch's generator, so a seed mismatch
+    shows; the run's in-training evaluation between the epochs must not shift the draws."""
+    from t2s.lifelong.single_task import POLICY_FILE, train_single
+    from t2s.models.policy import Policy
+
+    request = _configured(_request(data, tmp_path / "run", algo), policy={"dropout": 0.1}, train={"epochs": 2,
+                          "feature_noise": 0.1, "proprio_noise": 0.2})
+    start_run(replace(request, task_ids=[SMALL_TASK]))
+    train_single(SMALL_SUITE, SMALL_TASK, data, tmp_path / "single", request.config, architecture=architecture)
+    run = torch.load(checkpoint_path(tmp_path / "run", 0), weights_only=False)["policy"]
+    single = Policy.load(tmp_path / "single" / POLICY_FILE).state_dict()
+    assert single.keys() == run.keys()
+    for key, value in single.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, run[key]), key
+
+
 def _forget_warnings(out: Path) -> None:
     path = out / RESULTS_FILE
     stored = json.loads(path.read_text())

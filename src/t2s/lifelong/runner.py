@@ -42,6 +42,7 @@ from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
 from t2s.lifelong.single_task import find_task_features
 from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
+from t2s.seeding import derived_seed, task_batch_rng, task_torch_seed
 from t2s.threads import torch_threads
 
 CHECKPOINTS = "checkpoints"
@@ -76,10 +77,6 @@ def eval_epochs(config: RunConfig) -> set[int]:
     epochs = config.train.epochs
     first = {0} if config.eval.select == "libero" else set()
     return {*first, 1, epochs, *range(config.eval.every, epochs + 1, config.eval.every)}
-
-
-def derived_seed(*parts: int) -> int:
-    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
 
 
 def checkpoint_path(out: Path, k: int) -> Path:
@@ -187,10 +184,10 @@ def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, Tas
         _evaluate_row(last, row, algo, results, evaluator, out, events)
         return
     events.task_started(0, 1, f"all {last + 1} tasks at once")
-    torch.manual_seed(derived_seed(config.seed, 0))
+    torch.manual_seed(task_torch_seed(config.seed, 0))
     algo.policy.fit_proprio_normalisation(np.concatenate([f.proprio for f in features.values()]))
     everything = WindowDataset(features, config.policy.history, config.policy.chunk)
-    stats = train_task(algo.policy, 0, everything, config.train, np.random.default_rng(derived_seed(config.seed, 0, 1)),
+    stats = train_task(algo.policy, 0, everything, config.train, task_batch_rng(config.seed, 0),
                        lambda s: events.epoch_done(0, s))
     _finish_stage(last, row, [stats], algo, results, evaluator, out, events)
 
@@ -230,7 +227,7 @@ def _evaluate_row(k: int, evaluate: list[int], algo: Algorithm, results: RunResu
 def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int, TaskFeatures],
                 config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
     events.task_started(k, len(results.task_ids), features[k].instruction)
-    torch.manual_seed(derived_seed(config.seed, k))
+    torch.manual_seed(task_torch_seed(config.seed, k))
     if k == 0:
         algo.policy.fit_proprio_normalisation(features[0].proprio)
     algo.start_task(k, features[k])
@@ -254,7 +251,7 @@ def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int
     if 0 in when:
         evaluate(0)
     stats = train_task(algo.policy, k, algo.training_data(k, current), config.train,
-                       np.random.default_rng(derived_seed(config.seed, k, 1)), after_epoch, algo.extra_loss(k),
+                       task_batch_rng(config.seed, k), after_epoch, algo.extra_loss(k),
                        algo.after_step)
     if best["state"] is not None:
         algo.restore(best["state"])

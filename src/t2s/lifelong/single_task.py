@@ -10,7 +10,9 @@ A run directory holds everything one needs to trust and redo its numbers::
                      a held-out check of a setting chosen on states 0.. keeps that result
 
 The policy is a T2S policy planned for one task (its pools hold that task's tokens only),
-so what it learns here is exactly what the first task of a lifelong run learns; or, with
+trained with the seeds of a run's task 0, so it is bit for bit what a one-task lifelong run
+(``t2s run --tasks I``) trains (tested); a run planned for more tasks gives its first task
+the j tokens most similar to its instruction out of the larger pool instead. Or, with
 ``architecture="linear"``, the baselines' ``nn.Linear`` twin of the same sizes.
 """
 
@@ -32,6 +34,7 @@ from t2s.files import write_text
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
+from t2s.seeding import task_batch_rng, task_torch_seed
 
 RUN_FILE, POLICY_FILE, EVAL_FILE = "run.json", "policy.pt", "eval.json"
 
@@ -57,14 +60,14 @@ def train_single(
     if (out / POLICY_FILE).exists() and not overwrite:
         raise T2SError(f"{out} already holds a trained policy; pick another --out or pass --overwrite")
     features = find_task_features(data, suite, task_id, config.policy.visual)
-    torch.manual_seed(config.seed)
+    torch.manual_seed(task_torch_seed(config.seed, 0))  # as task 0 of a run: the same draws
     policy = make_policy(architecture, config.policy, num_tasks=1)
     policy.fit_proprio_normalisation(features.proprio)
     if isinstance(policy, T2SPolicy):
         policy.add_task(0, features.language)
     dataset = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
     start = time.perf_counter()
-    history = train_task(policy, 0, dataset, config.train, np.random.default_rng(config.seed), progress=progress)
+    history = train_task(policy, 0, dataset, config.train, task_batch_rng(config.seed, 0), progress=progress)
     run = {
         "kind": "single-task",
         "suite": suite,
