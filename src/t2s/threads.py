@@ -1,4 +1,5 @@
-"""Intra-op thread control for torch, shared by the encoders, training and evaluation."""
+"""How torch runs on the CPU: intra-op threads and denormal floats, shared by the encoders,
+training and evaluation."""
 
 from __future__ import annotations
 
@@ -24,3 +25,21 @@ def torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush denormal floats to zero while torch runs, then restore the caller's mode.
+
+    Denormal arithmetic is slow on CPUs: eager EfficientNet ran 1.0–1.3× faster with it
+    (benchmarks/results/encoders-threads1.md), and a softmax Pattention whose keys have grown
+    in training, whose attention underflows to denormals, took 138 instead of 55 ms per
+    laptop-policy training step (benchmarks/results/denormals.md). Values below ~1e-38 become 0.
+    Torch has no getter for the mode, so it is read off a denormal product.
+    """
+    was_on = torch.tensor([1e-39], dtype=torch.float32).mul(1.0).item() == 0.0
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(was_on)

@@ -27,7 +27,7 @@ import numpy as np
 from t2s import T2SError
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
-from t2s.threads import torch_threads
+from t2s.threads import flush_denormals, torch_threads
 
 SETTLE_STEPS = 5
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
@@ -294,7 +294,7 @@ class PolicyActor:
             f = o["features"]
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
-        with torch_threads(self.threads):
+        with torch_threads(self.threads), flush_denormals():
             actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
         if self.binary_gripper:  # demos command the gripper fully open or closed; averaging blurs it
             actions[:, -1] = np.where(actions[:, -1] >= 0, 1.0, -1.0)

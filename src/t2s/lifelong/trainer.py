@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from t2s.data.dataset import WindowDataset
 from t2s.lifelong.config import TrainConfig
-from t2s.threads import torch_threads
+from t2s.threads import flush_denormals, torch_threads
 
 
 @dataclass
@@ -72,7 +72,7 @@ def train_task(
     per_epoch = math.ceil(len(data) / config.batch_size)
     optimizer, schedule = make_optimizer(params, config, per_epoch * config.epochs)
     history = []
-    with torch_threads(config.threads):
+    with torch_threads(config.threads), flush_denormals():
         for epoch in range(1, config.epochs + 1):
             policy.train()
             start, total, count = time.perf_counter(), 0.0, 0

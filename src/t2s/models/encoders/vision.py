@@ -15,10 +15,9 @@ concurrent builders never read a half-written file.
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from importlib.metadata import version
 from pathlib import Path
 from typing import Literal
@@ -28,7 +27,7 @@ import torch
 
 from t2s import T2SError
 from t2s.files import atomic_path, cache_root, file_sha256
-from t2s.threads import torch_threads
+from t2s.threads import flush_denormals, torch_threads
 
 Form = Literal["map", "pooled"]
 Backend = Literal["auto", "torch", "onnxruntime"]
@@ -66,29 +65,12 @@ class _FeatureMap(torch.nn.Module):
         return self.net.extract_features(x)
 
 
-@contextlib.contextmanager
-def _flush_denormals() -> Iterator[None]:
-    """Flush denormal floats to zero while eager torch runs, then restore the caller's mode.
-
-    Denormal arithmetic is slow on CPUs; DESIGN §5 found flushing helped eager torch a lot,
-    and benchmarks/results/encoders-threads1.md measures 1.0–1.3× here. It changes outputs
-    far less than the 1e-4 tolerance to onnxruntime (tested). Torch has no getter for the
-    mode, so it is read off a denormal product.
-    """
-    was_on = torch.tensor([1e-39], dtype=torch.float32).mul(1.0).item() == 0.0
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(was_on)
-
-
 def _torch_runner(image_size: int, threads: int | None) -> Runner:
     module = _FeatureMap(image_size)
 
     @torch.inference_mode()
     def run(x: np.ndarray) -> np.ndarray:
-        with _flush_denormals(), torch_threads(threads):
+        with flush_denormals(), torch_threads(threads):
             return module(torch.from_numpy(x)).numpy()
 
     return run
