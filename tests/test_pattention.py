@@ -187,8 +187,8 @@ def test_output_is_the_formula_over_the_selected_tokens(normalisation):
     keys, values = layer.pool_tokens()
     k, v = keys[layer.selection[1]], values[layer.selection[1]]
     scores = x @ k.T
-    if normalisation == "softmax":  # Tokenformer's n·softmax of the scores over their init std 0.02·√d_in
-        expected = 10 * (scores / (0.02 * math.sqrt(8))).softmax(-1) @ v
+    if normalisation == "softmax":  # Tokenformer's n·softmax, with dot-product attention's 1/√d_in
+        expected = 10 * (scores / math.sqrt(8)).softmax(-1) @ v
     else:
         expected = F.gelu(math.sqrt(10) * scores / scores.norm(dim=-1, keepdim=True)) @ v
     torch.testing.assert_close(layer(x, 1), expected)

@@ -42,11 +42,13 @@ GUIDANCES = ("language", "task_id", "naive")
 # Fields that only shape the initial values; every value they produce is in the state dict,
 # so a checkpoint loads into a layer whose config differs only in these.
 INIT_ONLY_FIELDS = ("n_layers", "model_dim", "seed")
-# Tokenformer's key init, for both forms of Θ. The softmax form divides the scores by their
-# standard deviation at initialisation on unit-variance inputs (KEY_STD·√d_in), so attention
-# starts far from uniform; the scale sits in the forward pass, where Adam's steps on the
-# keys (which do not shrink with the keys) move the scores as fast as in the l2_gelu form.
-KEY_STD = 0.02
+# Key init per Θ. l2_gelu divides the scores by their norm, so Tokenformer's N(0, 0.02) only
+# sets how fast Adam turns the keys. A softmax needs scores of unit scale to start away
+# from uniform attention: unit keys, with the 1/√d_in of dot-product attention in the
+# forward pass. Tokenformer's 0.02 keys behind a matching 1/(0.02·√d_in) scale fit faster
+# at first but diverged in training (Adam's steps, about lr whatever a parameter's size,
+# are 50× larger relative to such keys; benchmarks/results/theta.md).
+KEY_STD = {"softmax": 1.0, "l2_gelu": 0.02}
 
 
 @dataclass(frozen=True)
@@ -56,18 +58,20 @@ class PattentionConfig:
     ``normalisation``: Θ over each row of scores A = X Kᵀ, j the number of tokens in the call.
     ``softmax`` is the T2S paper's Θ (its Eq. 1) in the form Tokenformer's code gives it
     (``nonlinear_norm_func``, softmax branch: exp(A) / ‖exp(A)‖₁ · n, i.e. j·softmax) of the
-    scores scaled by 1/(0.02·√d_in) (``KEY_STD``): a plain softmax of the raw scores starts
-    at uniform attention, every map the mean of its values whatever the input, and never
-    leaves it. ``l2_gelu`` is Tokenformer's other form, GeLU(√j · A / max(‖A‖₂, eps)).
+    scores scaled by 1/√d_in, with unit keys (``KEY_STD``): a plain softmax of the raw scores
+    with Tokenformer's small keys starts at uniform attention, every map the mean of its
+    values whatever the input, and never leaves it. ``l2_gelu`` is Tokenformer's other
+    form, GeLU(√j · A / max(‖A‖₂, eps)).
     ``guidance``: how a task picks its j tokens. ``language``: the paper's Top-K by cosine
     with the instruction embedding; ``task_id``: the same rule with a seeded random
     embedding per task id (ablation); ``naive``: task k gets tokens [k·j, (k+1)·j), nothing
     shared (ablation).
     ``mu``: at most ⌊mu·j⌋ of a task's j tokens are shared with earlier tasks (mu = 1 can
-    leave a task with no fresh token to train). The default 0.5 is ours; the paper sweeps it.
+    leave a task with no fresh token to train). The default 0.9 follows the paper's
+    description of it ("only 10% of task-specific tokens"); its sweep is an ablation.
     ``n_layers`` and ``model_dim`` (default d_in) size Tokenformer's value init
     N(0, std = 2 / (n_layers·√model_dim)), divided by √j for softmax (j·softmax starts near the
-    sum of the j values); keys are N(0, 0.02).
+    sum of the j values); keys are N(0, 0.02) for l2_gelu, N(0, 1) for softmax.
     ``seed`` fixes the language projection (embed_dim → d_in) and the task-id embeddings.
     """
 
@@ -75,7 +79,7 @@ class PattentionConfig:
     d_out: int
     n_tokens: int
     num_tasks: int
-    mu: float = 0.5
+    mu: float = 0.9
     normalisation: Normalisation = "softmax"
     guidance: Guidance = "language"
     n_layers: int = 1
@@ -135,7 +139,7 @@ class Pattention(nn.Module):
         value_std = 2.0 / (c.n_layers * math.sqrt(c.model_dim or c.d_in))
         if c.normalisation == "softmax":
             value_std /= math.sqrt(c.tokens_per_task)
-        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * KEY_STD)
+        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * KEY_STD[c.normalisation])
         self.register_buffer("fresh_values", torch.randn(c.n_tokens, c.d_out) * value_std)
         generator = torch.Generator().manual_seed(c.seed)
         self.register_buffer("projection", torch.randn(c.embed_dim, c.d_in, generator=generator))
@@ -170,7 +174,7 @@ class Pattention(nn.Module):
         """Θ over the last axis of ``scores (..., j)`` (``PattentionConfig.normalisation``)."""
         j = scores.shape[-1]
         if self.config.normalisation == "softmax":
-            return (scores * (1.0 / (KEY_STD * math.sqrt(self.config.d_in)))).softmax(dim=-1) * j
+            return (scores * (1.0 / math.sqrt(self.config.d_in))).softmax(dim=-1) * j
         norm = torch.linalg.vector_norm(scores, dim=-1, keepdim=True).clamp_min(self.config.eps)
         return F.gelu(scores * (math.sqrt(j) / norm))
 

@@ -94,7 +94,7 @@ class PolicyConfig:
     modes: int = 5
     chunk: int = 1
     ensemble_decay: float = 0.0
-    mu: float = 0.5
+    mu: float = 0.9
     normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
     seed: int = 0
