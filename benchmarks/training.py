@@ -2,9 +2,9 @@
 
 For each policy profile (``laptop``: the CPU setting; ``paper``: LIBERO's sizes) it times
 
-- one training step (forward + backward + AdamW step) on a batch of 64 windows of 10 steps
-  (``dummy_batch``, the shapes the feature cache gives), as samples per second;
-- one ``act_batch`` call for 1 and for 2 rollouts with full 10-step histories (what
+- one training step (forward + backward + AdamW step) on a batch of 64 windows of the
+  profile's history (``dummy_batch``, the shapes the feature cache gives), as samples per second;
+- one ``act_batch`` call for 1 and for 2 rollouts with full histories (what
   evaluation runs per environment step), in milliseconds.
 
 T2S is timed as the first task of a 10-task pool and as the 10th (after nine others, shared
@@ -46,7 +46,7 @@ def policies(profile: str) -> dict[str, tuple[torch.nn.Module, int]]:
 
 
 def train_step(policy, task: int) -> Callable[[], None]:
-    batch = policy.dummy_batch(BATCH, STEPS)
+    batch = policy.dummy_batch(BATCH, policy.config.history)
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4)
     policy.train()

@@ -32,9 +32,10 @@ def flush_denormals() -> Iterator[None]:
     """Flush denormal floats to zero while torch runs, then restore the caller's mode.
 
     Denormal arithmetic is slow on CPUs: eager EfficientNet ran 1.0–1.3× faster with it
-    (benchmarks/results/encoders-threads1.md), and a softmax Pattention whose keys have grown
-    in training, whose attention underflows to denormals, took 138 instead of 55 ms per
-    laptop-policy training step (benchmarks/results/denormals.md). Values below ~1e-38 become 0.
+    (benchmarks/results/encoders-threads1.md), and once a Pattention's tokens have grown in
+    training its attention underflows to denormals: a laptop-policy training step took 66
+    instead of 20 ms with softmax, 34 instead of 22 with l2_gelu
+    (benchmarks/results/denormals.md). Values below ~1e-38 become 0.
     Torch has no getter for the mode, so it is read off a denormal product.
     """
     was_on = torch.tensor([1e-39], dtype=torch.float32).mul(1.0).item() == 0.0

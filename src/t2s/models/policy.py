@@ -68,9 +68,9 @@ class PolicyConfig:
     with temporal ensembling much better for frozen features). ``ensemble_decay``: ACT's m,
     weights exp(−m·i) with i = 0 the oldest prediction; 0 is the plain average of §9.
     ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
-    ``normalisation`` defaults to Tokenformer's L2-norm + GeLU until the closed-loop
-    comparison with the paper's softmax (``PattentionConfig``) is in
-    (benchmarks/results/theta.md); both learn.
+    ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax
+    (``PattentionConfig``): both learn, but in closed loop the softmax policy succeeded in
+    50 % of the episodes on three tasks against 83 % (benchmarks/results/theta.md).
     ``seed`` fixes the initial values (and the pools' fixed language projections).
     """
 
