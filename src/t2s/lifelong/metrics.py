@@ -85,7 +85,7 @@ def compute(matrix: Sequence[Sequence[float | None]], diag: Sequence[float] | No
 
 def libero_curve_score(successes: Sequence[float]) -> float:
     """LIBERO's in-training reading of a task: the evaluations' mean, each point after the
-    best one counted at the best value (the best checkpoint is the one kept)."""
+    best one counted at the best value (LIBERO keeps the best checkpoint)."""
     if not successes:
         raise T2SError("no in-training evaluations of this task to average")
     values = np.asarray(successes, dtype=float)

@@ -6,8 +6,8 @@ evaluating the current task after epoch 1, every ``eval.every`` epochs and after
 wrap-up → checkpoint → evaluate every task seen so far (row k of the success matrix).
 
 An evaluation that would repeat an earlier one exactly — the same policy fingerprint for the
-task (a T2S task after later tasks were learnt; a task's final evaluation, which reloaded
-its best evaluated epoch), the same settings and seeds — is copied from it, marked as such
+task (a T2S task after later tasks were learnt; a task's final evaluation, which repeats its
+last, or by LIBERO's rule its best, evaluated epoch), the same settings and seeds — is copied from it, marked as such
 (``eval.reuse_identical``, on by default; off with ``--set eval.reuse_identical=false``).
 
 ``RUN/results.json`` is rewritten atomically after every evaluation. The checkpoint

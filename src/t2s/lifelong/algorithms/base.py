@@ -95,7 +95,7 @@ class Algorithm:
         return None
 
     def end_task(self, k: int, data: WindowDataset) -> None:
-        """After training task k (the best checkpoint already reloaded)."""
+        """After training task k (with ``eval.select="libero"``, its best evaluation already reloaded)."""
 
     def policy_task(self, j: int) -> int:
         return j
@@ -123,7 +123,7 @@ class Algorithm:
         self.policy.load_state_dict(state["policy"])
 
     def snapshot(self) -> dict[str, Tensor]:
-        """The parameters, copied (the runner keeps the best epoch's)."""
+        """The parameters, copied (the runner keeps the best epoch's under LIBERO's rule)."""
         return {k: v.detach().clone() for k, v in self.policy.state_dict().items() if isinstance(v, torch.Tensor)}
 
     def restore(self, snapshot: dict[str, Tensor]) -> None:

@@ -75,7 +75,7 @@ class T2S(Algorithm):
         return outputs
 
     def _balance(self, k: int, features: TaskFeatures) -> dict[str, dict[str, float]]:
-        """Fresh vs shared tokens on the task's first windows (a fixed probe of real features)."""
+        """Fresh vs shared tokens on 32 of the task's windows, spread over its demos (real features)."""
         windows = WindowDataset({k: features}, self.config.policy.history, self.config.policy.chunk)
         probe = windows.gather(np.linspace(0, len(windows) - 1, min(32, len(windows))).astype(int))
         return self.policy.token_balance(probe, k)
