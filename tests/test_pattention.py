@@ -59,7 +59,7 @@ def test_training_a_new_task_leaves_earlier_tasks_bit_identical(normalisation, g
         with torch.no_grad():
             before = [model(probe, t) for t in range(task + 1)]
         params = trainable_parameters(model)
-        if optimizer_over == "all parameters":  # the trap of DESIGN §2, at its worst
+        if optimizer_over == "all parameters":  # the AdamW trap (decay moves zero-grad parameters), at its worst
             model.requires_grad_(True)
             params = list(model.parameters())
         train(model, task, params)
@@ -98,7 +98,7 @@ def test_selection_sees_the_trained_keys_of_earlier_tasks():
 
 
 def reference_selection(layer: Pattention, embedding: Tensor) -> set[int]:
-    """DESIGN §2 steps 1–2, literally: top-j, drop the least similar shared, fill with unused."""
+    """The paper's selection steps, literally: top-j, drop the least similar shared, fill with unused."""
     c = layer.config
     similarity = F.cosine_similarity(layer.pool_tokens()[0], (embedding @ layer.projection)[None], dim=1).tolist()
     ranked = sorted(range(c.n_tokens), key=lambda t: -similarity[t])

@@ -80,7 +80,7 @@ def test_training_a_new_task_leaves_earlier_tasks_bit_identical(variant, optimiz
         before = [outputs(policy, probe, t) for t in range(task + 1)]
         fingerprints = [policy.fingerprint(t) for t in range(task + 1)]
         params = policy.trainable_parameters()
-        if optimizer_over == "all parameters":  # the trap of DESIGN §2 at its worst
+        if optimizer_over == "all parameters":  # the AdamW trap (decay moves zero-grad parameters) at its worst
             policy.requires_grad_(True)
             params = list(policy.parameters())
         train(policy, task, params)

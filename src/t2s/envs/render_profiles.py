@@ -1,7 +1,7 @@
 """Render profiles: `upstream` (LIBERO's visuals as shipped) and `fast` (for CPU machines).
 
 On a software renderer (llvmpipe) LIBERO's frames are geometry-bound: a scene has
-250k-380k visual mesh faces (DESIGN §3). The `fast` profile
+250k-380k visual mesh faces. The `fast` profile
 
 - decimates every large mesh that only visual geoms use (collision geoms never change)
   to a tenth of its faces, except the gripper the eye-in-hand camera looks at; textured

@@ -272,8 +272,8 @@ class PolicyActor:
     """A trained policy as an ``ActionSource``: one history per env slot, acting on the
     features the workers encoded (``EnvSpec.vision``).
 
-    ``binary_gripper``: send the gripper command's sign, as the demonstrations do (DESIGN
-    §9); an ensembled or regressed command near 0 would leave the gripper half shut.
+    ``binary_gripper``: send the gripper command's sign, as the demonstrations do; an
+    ensembled or regressed command near 0 would leave the gripper half shut.
     ``threads``: torch's intra-op threads while acting (``EvalConfig.threads``).
     """
 

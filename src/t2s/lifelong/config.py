@@ -1,6 +1,6 @@
 """Typed run configuration with named profiles: policy sizes, training and evaluation.
 
-``paper`` is LIBERO's protocol (DESIGN §6) with the T2S paper's policy; ``laptop`` is sized
+``paper`` is LIBERO's lifelong protocol with the T2S paper's policy; ``laptop`` is sized
 for a 2-core CPU; ``smoke`` runs in seconds for CI. Every run writes its fully resolved
 config, so a result can always be traced to the exact settings that made it.
 """

@@ -1,4 +1,4 @@
-"""FWT, NBT and AUC from a success matrix (DESIGN §6, the T2S paper's definitions).
+"""FWT, NBT and AUC from a success matrix (the T2S paper's definitions).
 
 ``r[i][j]``: success rate on task j after learning tasks 0..i (M tasks, 0-based here).
 

@@ -1,4 +1,4 @@
-"""The lifelong protocol (DESIGN §6): tasks in order, each trained, evaluated, checkpointed.
+"""The lifelong protocol (LIBERO's): tasks in order, each trained, evaluated, checkpointed.
 
 For task k of M: the algorithm's set-up → ``epochs`` epochs on the task's cached features,
 evaluating the current task after epoch 1, every ``eval.every`` epochs and after the last

@@ -1,4 +1,4 @@
-"""Policy heads: how the raw output of the head map becomes actions and a loss (DESIGN §7).
+"""Policy heads: how the raw output of the head map becomes actions and a loss.
 
 A head holds no parameters (the map in front of it does, a Pattention in the T2S policy), so
 it can never break the no-forgetting invariant. Both predict a chunk of ``chunk`` actions per

@@ -1,4 +1,4 @@
-"""Pattention with a T2S token pool (DESIGN §2).
+"""Pattention with a T2S token pool (Tokenformer's layer, the T2S paper's skill scaling).
 
 A Pattention layer maps ``X (..., d_in)`` to ``Θ(X Kᵀ) V (..., d_out)``, where K and V are
 the key and value tokens that the current task selected from this layer's pool of ``n``.
@@ -189,19 +189,21 @@ class Pattention(nn.Module):
         shared = self._shared_groups(task)
         if not shared:
             return self.key_blocks[task], self.value_blocks[task]
+        if torch.is_grad_enabled():  # training: the own block must stay live
+            return self._gather(task, shared)
         stamp = tuple((id(p), p.data_ptr(), p._version) for b in (task, *(b for b, _ in shared))
                       for p in (self.key_blocks[b], self.value_blocks[b]))
         cached = self._gathered.get(task)
-        if cached is not None and cached[0] == stamp and not torch.is_grad_enabled():
-            return cached[1]
+        if cached is None or cached[0] != stamp:
+            cached = self._gathered[task] = (stamp, self._gather(task, shared))
+        return cached[1]
+
+    def _gather(self, task: int, shared: list[tuple[int, Tensor]]) -> tuple[Tensor, Tensor]:
         keys, values = [self.key_blocks[task]], [self.value_blocks[task]]
         for block, rows in shared:
             keys.append(self.key_blocks[block].index_select(0, rows).detach())
             values.append(self.value_blocks[block].index_select(0, rows).detach())
-        tokens = torch.cat(keys), torch.cat(values)
-        if not torch.is_grad_enabled():
-            self._gathered[task] = (stamp, tokens)
-        return tokens
+        return torch.cat(keys), torch.cat(values)
 
     def _shared_groups(self, task: int) -> list[tuple[int, Tensor]]:
         """(owner block, rows in it) of the task's shared tokens; cached per device."""
@@ -230,7 +232,7 @@ class Pattention(nn.Module):
     # ----------------------------------------------------------- skill scaling
 
     def add_task(self, task: int, embedding: Tensor | None = None) -> None:
-        """Select task ``task``'s j tokens (DESIGN §2 steps 1–3) and make its fresh ones trainable.
+        """Select task ``task``'s j tokens (the paper's Algorithm 1, selection steps) and make its fresh ones trainable.
 
         ``embedding`` is the task's 384-d instruction embedding; guidance ``task_id`` and
         ``naive`` ignore it. Freezes every other block, so only this task's specific tokens

@@ -1,6 +1,7 @@
 """The behaviour-cloning policy: T2S (every parameter a pool token) and its ``nn.Linear`` twin.
 
-LIBERO-style (DESIGN §2, §8), on pre-computed frozen features. Per time step the tokens
+LIBERO-style (LIBERO's ResNet-T, the T2S paper's TPST), on pre-computed frozen features.
+Per time step the tokens
 
     [language, proprioception (joints 7 + gripper 2), agentview, eye-in-hand]
 
@@ -59,14 +60,15 @@ INIT_ONLY_FIELDS = ("seed",)
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """Sizes and choices of the policy; the defaults are LIBERO's ResNet-T sizes (DESIGN §8).
+    """Sizes and choices of the policy; the defaults are LIBERO's ResNet-T sizes.
 
     ``*_tokens`` are the tokens one task uses in each map of that kind (j); a T2S pool holds
     j·num_tasks. At the defaults one task's active parameters are about those of the
     ``nn.Linear`` twin (Linear 64→384 ≈ 64 tokens, MLP 256 = 256 tokens).
-    ``chunk``: actions predicted per step (1: the paper's setting; DESIGN §9 found chunks
-    with temporal ensembling much better for frozen features). ``ensemble_decay``: ACT's m,
-    weights exp(−m·i) with i = 0 the oldest prediction; 0 is the plain average of §9.
+    ``chunk``: actions predicted per step (1: the paper's setting; chunks with temporal
+    ensembling did much better for frozen features in an early feasibility test).
+    ``ensemble_decay``: ACT's m, weights exp(−m·i) with i = 0 the oldest prediction; 0 is
+    the plain average.
     ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
     ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax
     (``PattentionConfig``): both learn, but in closed loop the softmax policy succeeded in
@@ -129,8 +131,9 @@ class PolicyConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "libero": {},  # the defaults: LIBERO's sizes and GMM head, one action per step
     "paper": {"head": "mse"},  # the T2S paper: LIBERO's policy trained with mean squared error
-    # CPU-sized; 8-step chunks with ensembling and MSE as DESIGN §9's best frozen-feature
-    # recipe (the GMM collapsed onto the expert's constant rotation dimensions here); wider
+    # CPU-sized; 8-step chunks with ensembling and MSE as the best frozen-feature recipe of
+    # an early feasibility test (the GMM collapsed onto the expert's constant rotation
+    # dimensions here); wider
     # maps and one step of history, trained long (TrainConfig laptop), beat a history of 10
     # at equal CPU time (benchmarks/results/single_task.md).
     "laptop": dict(d_model=128, n_layers=2, n_heads=4, head_dim=32, input_tokens=256, attn_tokens=64,
@@ -386,7 +389,7 @@ class T2SPolicy(Policy):
         super().__init__(config, pattention_factory(config, num_tasks), num_tasks)
 
     def add_task(self, task: int, instruction: Tensor | np.ndarray) -> None:
-        """Select task ``task``'s tokens in every layer by its instruction embedding (DESIGN §2).
+        """Select task ``task``'s tokens in every layer by its instruction embedding (language guidance).
 
         Takes the 384-d embedding (``t2s.models.encoders.LanguageEncoder``), the same vector
         that the batches carry as ``language``: the policy stays free of encoders, and

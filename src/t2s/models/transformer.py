@@ -1,4 +1,4 @@
-"""The temporal transformer of the policy, built from a layer factory (DESIGN §2 TPST, §8).
+"""The temporal transformer of the policy, built from a layer factory (the T2S paper's TPST).
 
 Every learnable map of the architecture is asked from a ``LayerFactory``, so one definition
 gives both policies: the T2S one (each map a Pattention with a token pool) and its

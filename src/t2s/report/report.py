@@ -12,7 +12,7 @@ from t2s.files import write_text
 from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RunResults
 from t2s.report import plots
-from t2s.report.summary import DIAG_MEANINGS, run_record, trainable_tokens
+from t2s.report.summary import DIAG_MEANINGS, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
 
@@ -31,11 +31,8 @@ def _mean_se(values: list[float | None]) -> str:
 def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
     if run.joint:
         return run.final_success(), None, None
-    try:
-        m = run.metrics(diag)
-    except T2SError:  # a run without the evaluations this reading needs
-        return None, None, None
-    return m.fwt, m.nbt, m.auc
+    m = metrics_by_diag(run)[diag]  # None: the run lacks the evaluations this reading needs
+    return (None, None, None) if m is None else (m["fwt"], m["nbt"], m["auc"])
 
 
 def table_one(runs: list[RunResults], diag: str) -> str:

@@ -1,4 +1,4 @@
-"""Frozen pretrained encoders whose weights install offline from PyPI (DESIGN §5).
+"""Frozen pretrained encoders whose weights install offline from PyPI.
 
 - :class:`LanguageEncoder`: all-MiniLM-L6-v2, one 384-d unit-norm embedding per instruction.
 - :class:`VisionEncoder`: EfficientNet-Lite0 (ImageNet), per camera image either 16 spatial
