@@ -1,53 +1,147 @@
-"""Rollout benchmark: evaluation steps/s against the raw env stepping loop, 1 vs 2 workers.
+"""Rollout benchmark: where a closed-loop env step goes, and evaluation steps/s against LIBERO.
 
-- raw loop: one env in this process, the same two 128×128 cameras, a fixed action per
-  step — what the simulator alone costs;
-- evaluation: ``EnvPool`` with W worker envs, each encoding its two cameras with the
-  frozen EfficientNet-Lite0, and a ``PolicyActor`` (laptop-profile T2S policy, batched
-  over the live envs) in the main process, the same step budget per env.
+Variants, each in a fresh process, alternated ``--reps`` times (medians):
 
-Overhead = 1 − (evaluation steps/s with 1 worker) / (raw steps/s): what the policy,
-encoder and process plumbing add (target ≤ 15%). Variants alternate, --reps times; medians.
-Writes benchmarks/results/rollout.md.
+- ``upstream_loop``: LIBERO as a user gets it: its ``OffScreenRenderEnv`` (upstream visuals,
+  both 128×128 cameras), a fixed action per step, no encoder, one process;
+- ``raw_loop``: t2s's env in the ``fast`` render profile, the same loop;
+- ``eval_1_worker`` / ``eval_2_workers``: ``EnvPool`` with W worker envs, each encoding its
+  cameras with the frozen EfficientNet-Lite0, and a ``PolicyActor`` (laptop-profile T2S, the
+  10th task of a 10-task pool) batched over the live envs in the main process;
+- ``eval_2_workers_baseline``: the same evaluation run by the code of ``--baseline``
+  (default: the commit the throughput issue was filed at), checked out in a temporary git
+  worktree;
+- levers under trial (``LEVERS``): the same evaluation with one change.
 
-Run:  .venv/bin/python benchmarks/rollout.py [--suite libero_goal --task 8] [--reps 3] [--steps 60]
+``breakdown_ms``: one worker in closed loop with ``EnvSpec.profile`` (``t2s.envs.step_timing``):
+exclusive milliseconds per env step in physics, controller, observables, each camera's render,
+each camera's encoding (one call per camera while profiling), the policy, IPC and waiting,
+and episode resets; the parts sum to the measured wall time per step.
+
+Writes benchmarks/results/rollout.md (and ``--json PATH``).
+
+Run:  .venv/bin/python benchmarks/rollout.py [--suite libero_goal --task 8] [--reps 3] [--steps 60] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-import torch.nn.functional as F
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+BASELINE = "68c4a77"  # main when the throughput issue was filed: 22.7 steps/s with 2 workers then
+ACTION = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
+NUM_TASKS = 10
+#: name -> (extra environment variables for the evaluation's processes, what it changes)
+LEVERS: dict[str, tuple[dict[str, str], str]] = {
+    "eval_2_workers_llvmpipe_no_threads": (
+        {"LP_NUM_THREADS": "0"}, "Mesa's llvmpipe renders in the calling thread (LP_NUM_THREADS=0)"),
+}
 
-from t2s.envs.libero_env import make_env
-from t2s.envs.rollout import EnvPool, EnvSpec, PolicyActor
-from t2s.envs.suites import evaluation_init_states
-from t2s.models import PolicyConfig, T2SPolicy
 
-RESULTS = Path(__file__).resolve().parent / "results"
-ACTION = np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+# -- measurements, each run in a child process (``--child``) ---------------------------------
+def upstream_loop(suite: str, task: int, steps: int) -> dict:
+    from t2s.envs.gl import configure_gl
+    from t2s.envs.suites import evaluation_init_states, get_task
+
+    configure_gl()
+    from libero.libero.envs import OffScreenRenderEnv
+
+    env = OffScreenRenderEnv(bddl_file_name=get_task(suite, task).bddl_file, camera_heights=128, camera_widths=128)
+    env.seed(0)
+    env.reset()
+    env.set_init_state(evaluation_init_states(suite, task)[0])
+    return {"steps_per_s": _loop(env, steps)}
 
 
-def raw_steps_per_second(env, state: np.ndarray, steps: int) -> float:
-    env.reset_to(state, seed=0)
+def raw_loop(suite: str, task: int, steps: int) -> dict:
+    from t2s.envs.libero_env import make_env
+    from t2s.envs.suites import evaluation_init_states
+
+    env = make_env(suite, task)
+    env.reset_to(evaluation_init_states(suite, task)[0], seed=0)
+    return {"steps_per_s": _loop(env, steps)}
+
+
+def _loop(env, steps: int) -> float:
+    import numpy as np
+
+    action = np.array(ACTION)
+    env.step(action)  # first-step costs (buffers, caches) are not the loop's
     start = time.perf_counter()
     for _ in range(steps):
-        env.step(ACTION)
+        env.step(action)
     return steps / (time.perf_counter() - start)
 
 
-def pool_steps_per_second(pool: EnvPool, actor: PolicyActor, states: np.ndarray, steps: int) -> float:
-    episodes = range(len(pool.workers))  # one episode per worker, all running `steps` steps
-    start = time.perf_counter()
-    results = pool.evaluate(actor, states, episodes, max_steps=steps, seed=0)
-    return sum(r.steps for r in results) / (time.perf_counter() - start)
+def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False) -> dict:
+    """Steps/s of ``workers`` envs running ``steps`` steps each, using only the API that the
+    baseline commit has too (its PolicyActor was no context manager)."""
+    import torch
+    import torch.nn.functional as F
+
+    from t2s.envs.rollout import EnvPool, EnvSpec, PolicyActor
+    from t2s.envs.suites import evaluation_init_states
+    from t2s.models import PolicyConfig, T2SPolicy
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    states = evaluation_init_states(suite, task)
+    policy = T2SPolicy(PolicyConfig.profile("laptop"), NUM_TASKS)
+    base = torch.randn(384)
+    for t in range(NUM_TASKS):
+        policy.add_task(t, F.normalize(base + 0.5 * torch.randn(384), dim=0))
+    language = F.normalize(base, dim=0).numpy()
+    extra = {"profile": True} if profile else {}
+    with EnvPool(EnvSpec(suite, task, vision="pooled", **extra), workers) as pool:
+        rates = []
+        for measured_steps in (5, steps):  # a short warm-up evaluation, then the measured one
+            actor = PolicyActor(policy, NUM_TASKS - 1, language)
+            with actor if hasattr(actor, "__enter__") else contextlib.nullcontext(actor):
+                start = time.perf_counter()
+                results = pool.evaluate(actor, states, range(workers), max_steps=measured_steps, seed=0)
+                seconds = time.perf_counter() - start
+            rates.append(sum(r.steps for r in results) / seconds)
+            breakdown = pool.step_breakdown() if profile else {}
+    return {"steps_per_s": rates[-1], "breakdown_ms": breakdown, "ms_per_step": 1000 / rates[-1]}
+
+
+MEASURES = {"upstream_loop": upstream_loop, "raw_loop": raw_loop, "evaluation": evaluation}
+
+
+# -- orchestration --------------------------------------------------------------------------
+def run_child(measure: str, args: argparse.Namespace, src: Path, env: dict[str, str] | None = None,
+              **kwargs) -> dict:
+    spec = json.dumps({"measure": measure, "suite": args.suite, "task": args.task, **kwargs})
+    child_env = {**os.environ, "PYTHONPATH": str(src), **(env or {})}
+    out = subprocess.run([sys.executable, __file__, "--child", spec], env=child_env, capture_output=True,
+                         text=True, timeout=1800)
+    if out.returncode != 0:
+        raise RuntimeError(f"{measure} {kwargs} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@contextlib.contextmanager
+def checkout(commit: str):
+    """The repository at ``commit`` in a temporary worktree; its ``src`` path."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit],
+                       check=True, capture_output=True)
+        try:
+            yield path / "src"
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
 
 
 def main() -> None:
@@ -55,44 +149,71 @@ def main() -> None:
     parser.add_argument("--suite", default="libero_goal")
     parser.add_argument("--task", type=int, default=8)
     parser.add_argument("--reps", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=60, help="steps per env in every evaluation variant")
+    parser.add_argument("--upstream-steps", type=int, default=20, help="upstream LIBERO renders ~2 steps/s here")
+    parser.add_argument("--baseline", default=BASELINE, help="commit whose evaluation is the baseline")
+    parser.add_argument("--json", type=Path, help="also write the results as JSON here")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    if args.child:
+        spec = json.loads(args.child)
+        print(json.dumps(MEASURES[spec.pop("measure")](**spec)))
+        return
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
-    states = evaluation_init_states(args.suite, args.task)
-    policy = T2SPolicy(PolicyConfig.profile("laptop"), 1)
-    language = F.normalize(torch.randn(384), dim=0)
-    policy.add_task(0, language)
-    env = make_env(args.suite, args.task)
-    pools = {w: EnvPool(EnvSpec(args.suite, args.task, vision="pooled"), w) for w in (1, 2)}
-    rates: dict[str, list[float]] = {"raw env loop (1 process)": [], "evaluation, 1 worker": [],
-                                     "evaluation, 2 workers": []}
-    try:
-        for _ in range(args.reps):
-            rates["raw env loop (1 process)"].append(raw_steps_per_second(env, states[0], args.steps))
-            for w, pool in pools.items():
-                actor = PolicyActor(policy, 0, language.numpy())
-                rates[f"evaluation, {w} worker{'s' if w > 1 else ''}"].append(
-                    pool_steps_per_second(pool, actor, states, args.steps))
-            print({k: round(v[-1], 2) for k, v in rates.items()}, flush=True)
-    finally:
-        env.close()
-        for pool in pools.values():
-            pool.close()
+    src = ROOT / "src"
+    steps = {"steps": args.steps}
+    rates: dict[str, list[float]] = {}
+    breakdowns: list[dict] = []
+    with checkout(args.baseline) as baseline_src:
+        variants = {
+            "upstream_loop": lambda: run_child("upstream_loop", args, src, steps=args.upstream_steps),
+            "raw_loop": lambda: run_child("raw_loop", args, src, **steps),
+            "eval_1_worker": lambda: run_child("evaluation", args, src, workers=1, **steps),
+            "eval_2_workers": lambda: run_child("evaluation", args, src, workers=2, **steps),
+            "eval_2_workers_baseline": lambda: run_child("evaluation", args, baseline_src, workers=2, **steps),
+            **{name: (lambda env=env: run_child("evaluation", args, src, env, workers=2, **steps))
+               for name, (env, _) in LEVERS.items()},
+        }
+        for rep in range(args.reps):
+            for name, measure in variants.items():
+                rates.setdefault(name, []).append(measure()["steps_per_s"])
+            breakdowns.append(run_child("evaluation", args, src, workers=1, profile=True, **steps))
+            print(f"rep {rep + 1}/{args.reps}:", {k: round(v[-1], 2) for k, v in rates.items()}, flush=True)
     med = {k: statistics.median(v) for k, v in rates.items()}
-    raw = med["raw env loop (1 process)"]
+    parts = sorted({p for b in breakdowns for p in b["breakdown_ms"]}, key=lambda p: -breakdowns[0]["breakdown_ms"].get(p, 0))
+    breakdown = {p: statistics.median(b["breakdown_ms"].get(p, 0.0) for b in breakdowns) for p in parts}
+    wall = statistics.median(b["ms_per_step"] for b in breakdowns)
+    result = {f"{k}_steps_per_s": v for k, v in med.items()} | {
+        "breakdown_ms": breakdown, "breakdown_wall_ms_per_step": wall, "baseline_commit": args.baseline,
+        "eval_2_workers_vs_baseline": med["eval_2_workers"] / med["eval_2_workers_baseline"],
+        "eval_2_workers_vs_upstream": med["eval_2_workers"] / med["upstream_loop"],
+        "runs": rates, "suite": args.suite, "task": args.task, "reps": args.reps, "steps": args.steps,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "load_at_start": load,
+    }
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_markdown(result, args)
+
+
+def write_markdown(r: dict, args: argparse.Namespace) -> None:
+    up = r["upstream_loop_steps_per_s"]
+    base = r["eval_2_workers_baseline_steps_per_s"]
+    names = [k.removesuffix("_steps_per_s") for k in r if k.endswith("_steps_per_s")]
+    lever_notes = {name: note for name, (_, note) in LEVERS.items()}
     lines = [
-        "# Rollout benchmark: evaluation against the raw env loop", "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-        f"load average at start {load}. {args.suite} task {args.task}, two 128×128 cameras, fast render profile.",
-        f"Command: `.venv/bin/python benchmarks/rollout.py --suite {args.suite} --task {args.task} "
-        f"--reps {args.reps} --steps {args.steps}`; medians over {args.reps} alternating reps.", "",
-        "| variant | env steps/s (all envs) | vs raw loop |", "|---|---|---|",
-        *[f"| {k} | {v:.2f} | {v / raw:.2f} |" for k, v in med.items()], "",
-        f"Policy + encoder + process overhead with 1 worker: {100 * (1 - med['evaluation, 1 worker'] / raw):.0f}% "
-        "(acting waits for the step and the step for acting: nothing overlaps).",
-        f"2 workers: {med['evaluation, 2 workers'] / med['evaluation, 1 worker']:.2f}× one worker's steps/s "
-        "(each env encodes its own cameras; only the batched policy runs in the main process).",
+        "# Rollout benchmark: where a step goes; evaluation against LIBERO and the baseline commit", "",
+        f"Machine: {r['machine']}; load average at start {r['load_at_start']}. {args.suite} task {args.task}, "
+        "two 128×128 cameras; t2s in the fast render profile.",
+        f"Command: `.venv/bin/python benchmarks/rollout.py --suite {args.suite} --task {args.task} --reps {args.reps} "
+        f"--steps {args.steps} --json benchmarks/results/rollout.json`; each variant in a fresh process, "
+        f"alternated, medians of {args.reps}. Baseline: commit {r['baseline_commit']}, run in a worktree.", "",
+        "| variant | env steps/s (all envs) | vs upstream LIBERO | vs baseline 2 workers |", "|---|---|---|---|",
+        *[f"| {n}{' — ' + lever_notes[n] if n in lever_notes else ''} | {r[n + '_steps_per_s']:.2f} | "
+          f"{r[n + '_steps_per_s'] / up:.1f}× | {r[n + '_steps_per_s'] / base:.2f}× |" for n in names], "",
+        f"Where a closed-loop step goes (1 worker, `EnvSpec.profile`; the parts sum to "
+        f"{sum(r['breakdown_ms'].values()):.1f} ms against {r['breakdown_wall_ms_per_step']:.1f} ms measured per step):", "",
+        "| part | ms per env step | share |", "|---|---|---|",
+        *[f"| {p} | {ms:.2f} | {100 * ms / r['breakdown_wall_ms_per_step']:.0f}% |" for p, ms in r["breakdown_ms"].items()],
     ]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "rollout.md").write_text("\n".join(lines) + "\n")

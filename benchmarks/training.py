@@ -5,7 +5,8 @@ For each policy profile (``laptop``: the CPU setting; ``paper``: LIBERO's sizes)
 - one training step (forward + backward + AdamW step) on a batch of 64 windows of the
   profile's history (``dummy_batch``, the shapes the feature cache gives), as samples per second;
 - one ``act_batch`` call for 1 and for 2 rollouts with full histories (what
-  evaluation runs per environment step), in milliseconds.
+  evaluation runs per environment step, inside ``Policy.acting``), in milliseconds, and
+  one plain call outside it.
 
 T2S is timed as the first task of a 10-task pool and as the 10th (after nine others, shared
 tokens gathered). Variants run interleaved, --reps times; the table gives medians and the
@@ -17,6 +18,7 @@ Run:  .venv/bin/python benchmarks/training.py [--reps 5] [--steps 10] [--threads
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import statistics
@@ -69,12 +71,13 @@ def act(policy, task: int, rollouts: int) -> Callable[[], None]:
     return lambda: policy.act_batch(histories, task)
 
 
-def timed(fn: Callable[[], None], n: int) -> float:
-    fn()  # warm-up
-    start = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return (time.perf_counter() - start) / n
+def timed(fn: Callable[[], None], n: int, context: contextlib.AbstractContextManager | None = None) -> float:
+    with context or contextlib.nullcontext():
+        fn()  # warm-up
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - start) / n
 
 
 def main() -> None:
@@ -93,25 +96,30 @@ def main() -> None:
         f"Command: `.venv/bin/python benchmarks/training.py --reps {args.reps} --steps {args.steps} "
         f"--threads {args.threads}`; medians over {args.reps} interleaved reps; ratio to the Linear twin "
         "of the same run.", "",
-        "| profile | policy | train samples/s | ratio | act 1 rollout ms | act 2 rollouts ms | ratio (1) |",
-        "|---|---|---|---|---|---|---|",
+        "| profile | policy | train samples/s | ratio | act 1 rollout ms | act 2 rollouts ms | ratio (1) "
+        "| act 1, plain call ms |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for profile in ("laptop", "paper"):
         variants = policies(profile)
         fns = {name: (train_step(p, t), act(p, t, 1), act(p, t, 2)) for name, (p, t) in variants.items()}
-        times: dict[str, list[list[float]]] = {name: [[], [], []] for name in fns}
+        times: dict[str, list[list[float]]] = {name: [[], [], [], []] for name in fns}
         for _ in range(args.reps):
             for name, (train, one, two) in fns.items():
+                policy, task = variants[name]
                 times[name][0].append(timed(train, args.steps))
-                times[name][1].append(timed(one, 5 * args.steps))
-                times[name][2].append(timed(two, 5 * args.steps))
+                times[name][1].append(timed(one, 5 * args.steps, policy.acting(task)))
+                times[name][2].append(timed(two, 5 * args.steps, policy.acting(task)))
+                times[name][3].append(timed(one, 5 * args.steps))
         med = {name: [statistics.median(t) for t in ts] for name, ts in times.items()}
         base = med["Linear twin"]
-        for name, (train, one, two) in med.items():
+        for name, (train, one, two, plain) in med.items():
             lines.append(f"| {profile} | {name} | {BATCH / train:.0f} | {base[0] / train:.2f} | {1000 * one:.1f} | "
-                         f"{1000 * two:.1f} | {one / base[1]:.2f} |")
+                         f"{1000 * two:.1f} | {one / base[1]:.2f} | {1000 * plain:.1f} |")
         print(lines[-3:], flush=True)
-    lines += ["", "ratio: throughput relative to the Linear twin (train), latency relative to it (act)."]
+    lines += ["", "ratio: throughput relative to the Linear twin (train), latency relative to it (act). "
+              "Acting is timed inside `Policy.acting` (what evaluation runs: eval mode set once, a T2S "
+              "task's tokens gathered once); the plain call gathers them per call, as every act did before."]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "training.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

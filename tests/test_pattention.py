@@ -194,9 +194,10 @@ def test_output_is_the_formula_over_the_selected_tokens(normalisation):
     torch.testing.assert_close(layer(x, 1), expected)
 
 
-def test_tokens_gathered_for_acting_follow_every_change_of_their_blocks():
-    """Without autograd a task's gathered tokens are reused; a training step, a restored
-    block or a load must show in the next output exactly as if nothing were kept."""
+def test_frozen_tokens_are_gathered_once_and_follow_every_change_between_evaluations():
+    """Inside ``frozen`` a task's gathered tokens are reused as they are; an evaluation
+    after a training step, a restored block or a load gathers them afresh, so its output
+    is the formula's exactly as if nothing were kept."""
     torch.manual_seed(5)
     layer = Pattention(PattentionConfig(d_in=8, d_out=5, n_tokens=30, num_tasks=3, mu=0.5))
     for task, embedding in enumerate(task_embeddings(2, seed=5)):
@@ -207,25 +208,29 @@ def test_tokens_gathered_for_acting_follow_every_change_of_their_blocks():
         keys, values = layer.pool_tokens()
         return layer.theta(x @ keys[layer.selection[1]].T) @ values[layer.selection[1]]
 
+    def evaluated() -> Tensor:
+        with torch.no_grad(), layer.frozen(1):
+            out = layer(x, 1)
+            assert layer._frozen[1][0] is layer._frozen[1][0] and torch.equal(layer(x, 1), out)
+        assert not layer._frozen, "leaving frozen() must drop the gathered copy"
+        return out
+
     assert layer._shared_groups(1), "task 1 must share tokens for this test"
-    with torch.no_grad():
-        first = layer(x, 1)
-        assert torch.equal(layer(x, 1), first) and layer.task_tokens(1)[0] is layer.task_tokens(1)[0]
+    first = evaluated()
     torch.testing.assert_close(first, formula())
     optimizer = torch.optim.AdamW(layer.trainable_parameters(), lr=0.1)
     layer(x, 1).square().sum().backward()
     optimizer.step()
+    stepped = evaluated()
+    assert not torch.equal(stepped, first)
+    torch.testing.assert_close(stepped, formula())
     with torch.no_grad():
-        stepped = layer(x, 1)
-        assert not torch.equal(stepped, first)
-        torch.testing.assert_close(stepped, formula())
         layer.key_blocks[1].copy_(layer.key_blocks[1] * 2)  # as Algorithm.restore writes a snapshot back
-        torch.testing.assert_close(layer(x, 1), formula())
+    torch.testing.assert_close(evaluated(), formula())
     state = {k: v.clone() for k, v in layer.state_dict().items() if isinstance(v, Tensor)}
     state["_extra_state"] = layer.get_extra_state()
     layer.load_state_dict(state)
-    with torch.no_grad():
-        torch.testing.assert_close(layer(x, 1), formula())
+    torch.testing.assert_close(evaluated(), formula())
 
 
 def test_l2_gelu_is_finite_on_an_all_zero_row():

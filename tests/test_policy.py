@@ -346,6 +346,33 @@ def rollout(policy: Policy, task: int, steps: int, greedy: bool) -> tuple[Histor
     return history, observations, actions
 
 
+@pytest.mark.parametrize("architecture", ["t2s", "linear"])
+def test_acting_gives_the_actions_of_plain_calls_and_then_lets_training_go_on(architecture):
+    """``Policy.acting`` (what evaluation runs in) changes speed only: the same actions as
+    acting outside it, the training mode kept, and a training step afterwards is seen by
+    the next evaluation."""
+    policy = make_policy(architecture, config(), num_tasks=3)
+    for task, embedding in enumerate(instructions(2, seed=21) if architecture == "t2s" else []):
+        policy.add_task(task, embedding)  # task 1 shares tokens with task 0: acting gathers them
+    policy.train()
+    torch.manual_seed(3)
+    outside = rollout(policy, 1, steps=5, greedy=False)[2]
+    torch.manual_seed(3)
+    with policy.acting(1):
+        inside = rollout(policy, 1, steps=5, greedy=False)[2]
+        assert not policy.training
+    assert policy.training
+    assert all(torch.equal(a, b) for a, b in zip(outside, inside))
+    before = rollout(policy, 1, steps=1, greedy=True)[2][0]
+    params = [p for p in policy.trainable_parameters() if p.requires_grad]
+    policy.loss(policy.dummy_batch(2, 3), 1).backward()
+    torch.optim.AdamW(params, lr=0.1).step()
+    with policy.acting(1):
+        after = rollout(policy, 1, steps=1, greedy=True)[2][0]
+    assert not torch.equal(after, before)
+    assert torch.equal(after, rollout(policy, 1, steps=1, greedy=True)[2][0])
+
+
 @pytest.mark.parametrize("head", ["gmm", "mse"])
 def test_act_returns_one_bounded_action_and_keeps_the_training_mode(head):
     torch.manual_seed(0)  # GMM actions are sampled

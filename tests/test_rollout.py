@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
 from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 
 from t2s.envs.libero_env import make_env
-from t2s.envs.rollout import SETTLE_ACTION, SETTLE_STEPS, EnvPool, EnvSpec, eval_seed
+from t2s import T2SError
+from t2s.envs.rollout import SETTLE_ACTION, SETTLE_STEPS, EnvPool, EnvSpec, PolicyActor, eval_seed
+from t2s.envs.step_timing import StepTimer
 from t2s.envs.suites import evaluation_init_states
 from t2s.models.encoders import VisionEncoder
 
@@ -95,3 +98,55 @@ def test_workers_send_the_features_of_the_images_they_send():
     direct = vision.encode(np.stack([obs["agentview_rgb"], obs["eye_in_hand_rgb"]]))
     assert obs["features"].shape == (2, *vision.output_shape)
     np.testing.assert_allclose(obs["features"], direct, rtol=1e-3, atol=1e-3)  # fp16, as the cache
+
+
+def test_step_timer_charges_every_part_and_changes_no_result():
+    """Profiling wraps the simulator's calls; the states it steps through are the same."""
+    state = evaluation_init_states(SMALL_SUITE, SMALL_TASK)[0]
+    action = np.array([0.3, 0.0, 0.1, 0.0, 0.0, 0.0, -1.0])
+    trajectories = []
+    for profiled in (False, True):
+        with make_env(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE) as env:
+            timer = StepTimer(env) if profiled else None
+            env.reset_to(state, seed=0)
+            states = []
+            for _ in range(3):
+                env.step(action)
+                states.append(env.get_state())
+            trajectories.append(np.stack(states))
+    assert np.array_equal(*trajectories)
+    seconds = timer.take()
+    parts = {"physics", "controller", "observables", "render agentview", "render robot0_eye_in_hand", "env other"}
+    assert parts <= set(seconds) and all(seconds[p] > 0 for p in parts), seconds
+    assert timer.take() == {}, "take() starts counting afresh"
+
+
+def test_profiled_evaluation_breaks_each_step_into_parts_that_sum_to_its_time():
+    spec = EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE, vision="pooled", profile=True)
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    with EnvPool(spec, workers=1) as pool:
+        start = time.perf_counter()
+        results = pool.evaluate(Recorder(), states, [0], max_steps=4, seed=0)
+        wall_ms = 1000 * (time.perf_counter() - start) / results[0].steps
+        breakdown = pool.step_breakdown()
+    expected = {"physics", "render agentview", "encode agentview_rgb", "encode eye_in_hand_rgb", "policy",
+                "ipc + waiting", "episode resets"}
+    assert expected <= set(breakdown) and all(ms >= 0 for ms in breakdown.values()), breakdown
+    assert 0.5 * wall_ms < sum(breakdown.values()) <= wall_ms
+
+
+def test_policy_actor_acts_only_inside_its_context():
+    import torch
+
+    from t2s.models import PolicyConfig, T2SPolicy
+
+    policy = T2SPolicy(PolicyConfig.profile("test"), num_tasks=1)
+    policy.add_task(0, torch.nn.functional.normalize(torch.randn(384), dim=0))
+    obs = {"features": np.zeros((2, policy.config.visual_dim), np.float32), "joint_states": np.zeros(7), "gripper_states": np.zeros(2)}
+    actor = PolicyActor(policy, 0, np.zeros(384, np.float32))
+    actor.start(0)
+    with pytest.raises(T2SError, match="inside its context"):
+        actor.act([0], [obs])
+    with actor:
+        assert actor.act([0], [obs]).shape == (1, 7)
+    assert policy.training, "leaving the context gives the policy its mode back"

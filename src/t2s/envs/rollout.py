@@ -15,7 +15,9 @@ episode with the reason recorded; the worker is restarted and evaluation goes on
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -27,6 +29,7 @@ import numpy as np
 from t2s import T2SError
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
+from t2s.envs.step_timing import StepTimer
 from t2s.threads import flush_denormals, torch_threads
 
 SETTLE_STEPS = 5
@@ -52,6 +55,8 @@ class EnvSpec:
     image_size: int = 128
     render_profile: str = "fast"
     vision: str | None = None
+    #: time each part of every step (``t2s.envs.step_timing``; ``EnvPool.step_breakdown``)
+    profile: bool = False
 
 
 @dataclass
@@ -86,6 +91,7 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
         env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
                        render_profile=spec.render_profile)
         encoder = _worker_encoder(spec)
+        timer = StepTimer(env) if spec.profile else None
     except Exception:  # noqa: BLE001 - reported to the main process, which decides
         conn.send(("error", traceback.format_exc(limit=3)))
         return
@@ -95,6 +101,7 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
         if kind == "close":
             env.close()
             return
+        started = time.perf_counter()
         try:
             if kind == "reset":
                 state, seed = payload
@@ -105,24 +112,37 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
                 obs, *_ = env.step(payload)
             sent = {k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}
             if encoder is not None:
-                sent["features"] = encoder(sent)
-            conn.send(("obs", (sent, env.success())))
+                sent["features"] = encoder(sent, timer)
+            success = env.success()
+            timings = None
+            if timer is not None:
+                timings = timer.take()
+                timings["worker other"] = time.perf_counter() - started - sum(timings.values())
+            conn.send(("obs", (sent, success, timings)))
         except Exception as err:  # noqa: BLE001 - MuJoCo instabilities surface as exceptions
             conn.send(("error", f"{type(err).__name__}: {err}"))
 
 
-def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray]], np.ndarray] | None:
+def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray], StepTimer | None], np.ndarray] | None:
     """``obs -> (2, *feature shape)`` for agentview and eye-in-hand, rounded through fp16
-    as the feature cache stores them; one thread, as every process shares the cores."""
+    as the feature cache stores them; one thread, as every process shares the cores.
+    With a timer the cameras are encoded one call each, to time each."""
     if spec.vision is None:
         return None
     from t2s.models.encoders import VisionEncoder
 
     vision = VisionEncoder(form=spec.vision, image_size=spec.image_size, threads=1)
 
-    def encode(obs: dict[str, np.ndarray]) -> np.ndarray:
-        images = np.stack([obs[k] for k in CAMERAS])
-        return vision.encode(images).astype(np.float16).astype(np.float32)
+    def encode(obs: dict[str, np.ndarray], timer: StepTimer | None) -> np.ndarray:
+        if timer is None:
+            features = vision.encode(np.stack([obs[k] for k in CAMERAS]))
+        else:
+            parts = []
+            for k in CAMERAS:
+                with timer.phase(f"encode {k}"):
+                    parts.append(vision.encode(obs[k][None]))
+            features = np.concatenate(parts)
+        return features.astype(np.float16).astype(np.float32)
 
     return encode
 
@@ -184,6 +204,8 @@ class EnvPool:
     def __init__(self, spec: EnvSpec, workers: int) -> None:
         self.spec = spec
         self.workers: list[_Worker] = []
+        self._seconds: dict[str, float] = {}  # EnvSpec.profile: time per part, summed over steps
+        self._timed_steps = 0
         try:
             for _ in range(max(1, workers)):
                 self.workers.append(_Worker(spec))
@@ -201,6 +223,19 @@ class EnvPool:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def step_breakdown(self) -> dict[str, float]:
+        """Milliseconds per env step in each part, over the steps evaluated since the last
+        call (``EnvSpec.profile``): the worker's parts (``StepTimer``), the policy (each
+        batched call shared by the envs it served), ``ipc + waiting`` (a step's round trip
+        minus the worker's own time) and ``episode resets`` (LIBERO's settling steps
+        included), spread over the steps. With one worker the parts sum to the wall time."""
+        steps, seconds = max(self._timed_steps, 1), self._seconds
+        self._seconds, self._timed_steps = {}, 0
+        return {part: 1000 * total / steps for part, total in seconds.items()}
+
+    def _charge(self, part: str, seconds: float) -> None:
+        self._seconds[part] = self._seconds.get(part, 0.0) + seconds
 
     def evaluate(
         self,
@@ -237,7 +272,10 @@ class EnvPool:
                 episode = queue.pop()
                 s = eval_seed(seed, self.spec.task_id, episode)
                 live[slot] = {"episode": episode, "seed": s, "steps": 0}
+                resetting = time.perf_counter()
                 kind, payload = self.workers[slot].call("reset", (init_states[episode], s))
+                if self.spec.profile:
+                    self._charge("episode resets", time.perf_counter() - resetting)
                 if kind == "obs":
                     observe(slot, payload[0])
                     policy.start(slot)
@@ -249,28 +287,41 @@ class EnvPool:
             start(slot)
         while live:
             slots = sorted(live)
+            acting = time.perf_counter()
             actions = policy.act(slots, [live[s]["obs"] for s in slots])
+            sent = time.perf_counter()
             for slot, action in zip(slots, actions):  # every env steps at once, then we collect
                 self.workers[slot].send("step", action)
             for slot in slots:
                 kind, payload = self.workers[slot].receive()
+                if kind == "obs" and payload[2] is not None:
+                    self._account(payload[2], (sent - acting) / len(slots), time.perf_counter() - sent)
                 live[slot]["steps"] += 1
                 if kind == "error":
                     finish(slot, False, payload)
                     self.workers[slot].restart()
                     start(slot)
                     continue
-                obs, success = payload
+                obs, success, _ = payload
                 observe(slot, obs)
                 if success or live[slot]["steps"] >= max_steps:
                     finish(slot, success, "" if success else "timeout")
                     start(slot)
         return sorted(results, key=lambda r: r.episode)
 
+    def _account(self, worker: dict[str, float], policy: float, round_trip: float) -> None:
+        for part, seconds in worker.items():
+            self._charge(part, seconds)
+        self._charge("policy", policy)
+        self._charge("ipc + waiting", round_trip - sum(worker.values()))
+        self._timed_steps += 1
+
 
 class PolicyActor:
     """A trained policy as an ``ActionSource``: one history per env slot, acting on the
-    features the workers encoded (``EnvSpec.vision``).
+    features the workers encoded (``EnvSpec.vision``). Use it as a context manager around
+    the evaluation: inside, the policy acts in ``Policy.acting`` (the task's tokens gathered
+    once) with ``threads`` intra-op threads and denormals flushed, set once, not per step.
 
     ``binary_gripper``: send the gripper command's sign, as the demonstrations do; an
     ensembled or regressed command near 0 would leave the gripper half shut.
@@ -282,11 +333,27 @@ class PolicyActor:
         self.policy, self.task, self.language, self.greedy = policy, task, language, greedy
         self.binary_gripper, self.threads = binary_gripper, threads
         self.histories: dict[int, Any] = {}
+        self._session: contextlib.ExitStack | None = None
+
+    def __enter__(self) -> PolicyActor:
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(torch_threads(self.threads))
+            stack.enter_context(flush_denormals())
+            stack.enter_context(self.policy.acting(self.task))
+            self._session = stack.pop_all()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
 
     def start(self, slot: int) -> None:
         self.histories[slot] = self.policy.new_history(self.language)
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
+        if self._session is None:
+            raise T2SError("PolicyActor acts inside its context: `with PolicyActor(...) as actor: pool.evaluate(actor, ...)`")
         if "features" not in obs[0]:
             raise T2SError("PolicyActor acts on encoded features: build the EnvPool with EnvSpec(vision=...)")
         histories = [self.histories[s] for s in slots]
@@ -294,8 +361,7 @@ class PolicyActor:
             f = o["features"]
             proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
             history.push(proprio, f[0], f[1])
-        with torch_threads(self.threads), flush_denormals():
-            actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
+        actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
         if self.binary_gripper:  # demos command the gripper fully open or closed; averaging blurs it
             actions[:, -1] = np.where(actions[:, -1] >= 0, 1.0, -1.0)
         return actions

@@ -323,7 +323,7 @@ class Evaluator:
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
             torch.manual_seed(self._sampling_seed(after_task, epoch, task))
-            with algo.evaluating(task):
+            with algo.evaluating(task), actor:  # the actor gathers the tokens as evaluation sees them
                 episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
                                                 self.config.seed, recorder.finish if recorder else None,
                                                 recorder.frame if recorder else None)

@@ -149,7 +149,7 @@ def evaluate_single(
         if on_episode is not None:
             on_episode(result)
 
-    with EnvPool(spec, workers or config.eval.workers) as pool:
+    with EnvPool(spec, workers or config.eval.workers) as pool, actor:
         results = pool.evaluate(actor, init_states, range(first_state, first_state + episodes),
                                 config.eval.max_steps, seed, episode_done,
                                 recorder.frame if recorder is not None else None)

@@ -25,7 +25,9 @@ The global mask M_G is derived from ``selection`` (their OR), so the two cannot 
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
@@ -151,7 +153,7 @@ class Pattention(nn.Module):
         self.key_blocks = nn.ParameterList(self._empty_blocks(c.d_in))
         self.value_blocks = nn.ParameterList(self._empty_blocks(c.d_out))
         self._groups: dict[tuple[int, torch.device], list[tuple[int, Tensor]]] = {}
-        self._gathered: dict[int, tuple[tuple, tuple[Tensor, Tensor]]] = {}  # task_tokens without autograd
+        self._frozen: dict[int, tuple[Tensor, Tensor]] = {}  # tasks being acted on (``frozen``)
 
     def extra_repr(self) -> str:
         c = self.config
@@ -167,7 +169,7 @@ class Pattention(nn.Module):
 
     def forward(self, x: Tensor, task: int) -> Tensor:
         """Pattention of ``x (..., d_in)`` with task ``task``'s stored selection."""
-        keys, values = self.task_tokens(task)
+        keys, values = self._frozen.get(task) or self.task_tokens(task)
         return self.theta(x @ keys.T) @ values
 
     def theta(self, scores: Tensor) -> Tensor:
@@ -179,24 +181,27 @@ class Pattention(nn.Module):
         return F.gelu(scores * (math.sqrt(j) / norm))
 
     def task_tokens(self, task: int) -> tuple[Tensor, Tensor]:
-        """The task's j key and value tokens: its own block live, shared ones detached.
-
-        Without autograd (acting, evaluation) the gathered tokens are kept and reused until
-        one of the blocks they come from is replaced, moved or changed in place (its storage
-        and version counter: an optimiser step, a checkpoint load, ``.to``), so an evaluation
-        gathers them once.
-        """
+        """The task's j key and value tokens: its own block live, shared ones detached."""
         shared = self._shared_groups(task)
         if not shared:
             return self.key_blocks[task], self.value_blocks[task]
-        if torch.is_grad_enabled():  # training: the own block must stay live
-            return self._gather(task, shared)
-        stamp = tuple((id(p), p.data_ptr(), p._version) for b in (task, *(b for b, _ in shared))
-                      for p in (self.key_blocks[b], self.value_blocks[b]))
-        cached = self._gathered.get(task)
-        if cached is None or cached[0] != stamp:
-            cached = self._gathered[task] = (stamp, self._gather(task, shared))
-        return cached[1]
+        return self._gather(task, shared)
+
+    @contextlib.contextmanager
+    def frozen(self, task: int) -> Iterator[None]:
+        """Acting on ``task``: its tokens gathered once, reused by every forward until exit.
+
+        A task's tokens cannot change while it is only evaluated, and gathering them per
+        call (an index_select and a cat per owner block, per layer) made T2S act ~2× slower
+        than its twin. Callers enter this through ``Policy.acting``, which also turns
+        autograd off, so nothing can train the frozen copy.
+        """
+        with torch.no_grad():
+            self._frozen[task] = self.task_tokens(task)
+        try:
+            yield
+        finally:
+            self._frozen.pop(task, None)
 
     def _gather(self, task: int, shared: list[tuple[int, Tensor]]) -> tuple[Tensor, Tensor]:
         keys, values = [self.key_blocks[task]], [self.value_blocks[task]]

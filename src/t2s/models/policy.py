@@ -266,6 +266,19 @@ class Policy(nn.Module):
         chunks = self.head.predict({k: v[rows, newest] for k, v in out.items()}, greedy).float().cpu()
         return torch.stack([h.ensemble(c, self.config.ensemble_decay) for h, c in zip(histories, chunks)])
 
+    @contextlib.contextmanager
+    def acting(self, task: int) -> Iterator[None]:
+        """Evaluating ``task``: eval mode and no autograd for the whole block, and each
+        Pattention layer's task tokens gathered once (``Pattention.frozen``) instead of per call.
+
+        Wrap an evaluation in it (``PolicyActor`` does); acting outside it gives the same
+        actions, only slower.
+        """
+        with _eval_mode(self), torch.inference_mode(), contextlib.ExitStack() as layers:
+            for layer in pools.pattention_layers(self).values():
+                layers.enter_context(layer.frozen(task))
+            yield
+
     def new_history(self, language: Tensor | np.ndarray) -> History:
         """An empty rollout history for the instruction embedding ``language`` (384,)."""
         return History(torch.as_tensor(language, dtype=torch.float32), self.config.history, self.config.chunk)
@@ -528,7 +541,11 @@ def _read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def _eval_mode(module: nn.Module) -> Iterator[None]:
+    """Eval mode for the block; a no-op when already there (``train()`` walks every module)."""
     was_training = module.training
+    if not was_training:
+        yield
+        return
     module.eval()
     try:
         yield
