@@ -52,7 +52,7 @@ def timed(fn, *args, **kwargs):
 
 def part_a(suite: str, task_ids: list[int], demos: int, tmp: Path) -> dict:
     """One process: per-demo seconds of each stage, env builds apart."""
-    stage1, steps, builds = [], [], {"no_cameras": []}
+    stage1, replays, steps, builds = [], [], [], {"no_cameras": []}
     stage2 = {p: [] for p in RENDER_PROFILES}
     episodes = {}
     for task_id in task_ids:
@@ -62,6 +62,7 @@ def part_a(suite: str, task_ids: list[int], demos: int, tmp: Path) -> dict:
         for k in range(demos):
             ep, seconds = timed(rollout_expert, env, episode_seed(0, task_id, k))
             stage1.append(seconds)
+            replays.append(replay_seconds(env, ep))
             if ep.success:
                 episodes[task_id].append(ep)
                 steps.append(ep.num_steps)
@@ -85,10 +86,23 @@ def part_a(suite: str, task_ids: list[int], demos: int, tmp: Path) -> dict:
         "successes": len(steps),
         "steps_per_demo_median": statistics.median(steps),
         "stage1_s_per_attempt_median": statistics.median(stage1),
+        "env_replay_s_per_attempt_median": statistics.median(replays),
+        "attempt_over_env_replay_median": statistics.median(a / r for a, r in zip(stage1, replays)),
         "stage2_s_per_demo_median": {p: statistics.median(v) for p, v in stage2.items()},
         "stage2_ms_per_step_median": {p: 1000 * statistics.median(v) / statistics.median(steps) for p, v in stage2.items()},
         "env_build_s_median": {k: statistics.median(v) for k, v in builds.items()},
     }
+
+
+def replay_seconds(env, ep) -> float:
+    """The env alone stepping the attempt's executed actions from its settled start: what
+    an attempt would cost if the expert (planning, state reads) and the placement took no time."""
+    env.reset_to(ep.init_state, seed=ep.seed)
+    actions = ep.executed if ep.executed is not None else ep.actions
+    start = time.perf_counter()
+    for action in actions:
+        env.step(action)
+    return time.perf_counter() - start
 
 
 def part_b(suite: str, task_ids: list[int], demos: int, workers: int, tmp: Path) -> dict:
@@ -139,6 +153,8 @@ def markdown(res: dict) -> str:
         "| stage | upstream | fast |",
         "|---|---|---|",
         f"| 1: expert rollout, no cameras (s/attempt) | {a['stage1_s_per_attempt_median']:.2f} | (same: no rendering) |",
+        f"| 1: the env alone stepping the same actions (s/attempt) | {a['env_replay_s_per_attempt_median']:.2f} | "
+        f"(attempt / env: {a['attempt_over_env_replay_median']:.2f}×) |",
         f"| 2: render {SIZE}px + write (s/demo) | {a['stage2_s_per_demo_median']['upstream']:.2f} | {a['stage2_s_per_demo_median']['fast']:.2f} |",
         f"| 2: per step, both cameras (ms) | {a['stage2_ms_per_step_median']['upstream']:.0f} | {a['stage2_ms_per_step_median']['fast']:.0f} |",
         f"| env construction (s) | {a['env_build_s_median']['upstream']:.1f} | {a['env_build_s_median']['fast']:.1f} |",

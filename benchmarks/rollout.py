@@ -10,8 +10,8 @@ Variants, each in a fresh process, alternated ``--reps`` times (medians):
   10th task of a 10-task pool) batched over the live envs in the main process;
 - ``eval_2_workers_baseline``: the same evaluation run by the code of ``--baseline``
   (default: the commit the throughput issue was filed at), checked out in a temporary git
-  worktree;
-- levers under trial (``LEVERS``): the same evaluation with one change.
+  worktree, and ``eval_2_workers@COMMIT`` for the intermediate commits in ``STEPS``;
+- levers (``LEVERS``): the same evaluation with one change undone or tried.
 
 ``breakdown_ms``: one worker in closed loop with ``EnvSpec.profile`` (``t2s.envs.step_timing``):
 exclusive milliseconds per env step in physics, controller, observables, each camera's render,
@@ -44,9 +44,11 @@ ACTION = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
 NUM_TASKS = 10
 #: name -> (extra environment variables for the evaluation's processes, what it changes)
 LEVERS: dict[str, tuple[dict[str, str], str]] = {
-    "eval_2_workers_llvmpipe_no_threads": (
-        {"LP_NUM_THREADS": "0"}, "Mesa's llvmpipe renders in the calling thread (LP_NUM_THREADS=0)"),
+    "eval_2_workers_llvmpipe_threads": (
+        {"LP_NUM_THREADS": str(os.cpu_count())}, "Mesa's default back: llvmpipe renders with a thread per core"),
 }
+#: Later commits measured like the baseline, to attribute the gain to its steps.
+STEPS = {"cdce77f": "T2S acts in Policy.acting; lockstep envs, llvmpipe threads"}
 
 
 # -- measurements, each run in a child process (``--child``) ---------------------------------
@@ -132,16 +134,18 @@ def run_child(measure: str, args: argparse.Namespace, src: Path, env: dict[str, 
 
 
 @contextlib.contextmanager
-def checkout(commit: str):
-    """The repository at ``commit`` in a temporary worktree; its ``src`` path."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "baseline"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit],
-                       check=True, capture_output=True)
-        try:
-            yield path / "src"
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
+def checkout(*commits: str):
+    """The repository at each commit in a temporary worktree; their ``src`` paths."""
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as worktrees:
+        paths = []
+        for commit in commits:
+            path = Path(tmp) / commit
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit],
+                           check=True, capture_output=True)
+            worktrees.callback(subprocess.run, ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
+                               capture_output=True)
+            paths.append(path / "src")
+        yield paths
 
 
 def main() -> None:
@@ -164,13 +168,15 @@ def main() -> None:
     steps = {"steps": args.steps}
     rates: dict[str, list[float]] = {}
     breakdowns: list[dict] = []
-    with checkout(args.baseline) as baseline_src:
+    with checkout(args.baseline, *STEPS) as (baseline_src, *step_srcs):
         variants = {
             "upstream_loop": lambda: run_child("upstream_loop", args, src, steps=args.upstream_steps),
             "raw_loop": lambda: run_child("raw_loop", args, src, **steps),
             "eval_1_worker": lambda: run_child("evaluation", args, src, workers=1, **steps),
             "eval_2_workers": lambda: run_child("evaluation", args, src, workers=2, **steps),
             "eval_2_workers_baseline": lambda: run_child("evaluation", args, baseline_src, workers=2, **steps),
+            **{f"eval_2_workers@{commit}": (lambda path=path: run_child("evaluation", args, path, workers=2, **steps))
+               for commit, path in zip(STEPS, step_srcs)},
             **{name: (lambda env=env: run_child("evaluation", args, src, env, workers=2, **steps))
                for name, (env, _) in LEVERS.items()},
         }
@@ -199,7 +205,8 @@ def write_markdown(r: dict, args: argparse.Namespace) -> None:
     up = r["upstream_loop_steps_per_s"]
     base = r["eval_2_workers_baseline_steps_per_s"]
     names = [k.removesuffix("_steps_per_s") for k in r if k.endswith("_steps_per_s")]
-    lever_notes = {name: note for name, (_, note) in LEVERS.items()}
+    lever_notes = {name: note for name, (_, note) in LEVERS.items()} | {
+        f"eval_2_workers@{commit}": note for commit, note in STEPS.items()}
     lines = [
         "# Rollout benchmark: where a step goes; evaluation against LIBERO and the baseline commit", "",
         f"Machine: {r['machine']}; load average at start {r['load_at_start']}. {args.suite} task {args.task}, "

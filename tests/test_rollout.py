@@ -29,7 +29,7 @@ class Recorder:
         self.calls = 0
         self.on_step = on_step
 
-    def start(self, slot: int) -> None:
+    def start(self, slot: int, seed: int) -> None:
         self.pending.add(slot)
 
     def act(self, slots, obs):
@@ -144,9 +144,36 @@ def test_policy_actor_acts_only_inside_its_context():
     policy.add_task(0, torch.nn.functional.normalize(torch.randn(384), dim=0))
     obs = {"features": np.zeros((2, policy.config.visual_dim), np.float32), "joint_states": np.zeros(7), "gripper_states": np.zeros(2)}
     actor = PolicyActor(policy, 0, np.zeros(384, np.float32))
-    actor.start(0)
+    actor.start(0, seed=0)
     with pytest.raises(T2SError, match="inside its context"):
         actor.act([0], [obs])
     with actor:
         assert actor.act([0], [obs]).shape == (1, 7)
     assert policy.training, "leaving the context gives the policy its mode back"
+
+
+def test_episodes_do_not_depend_on_the_number_of_workers():
+    """Each env is acted on alone, sampling from its episode's own stream: 1 and 2 workers
+    (different timing, different neighbours) give the same frames and results."""
+    import torch
+
+    from t2s.models import PolicyConfig, T2SPolicy
+
+    torch.manual_seed(0)
+    policy = T2SPolicy(PolicyConfig.profile("test"), num_tasks=1)  # a GMM head: actions are sampled
+    policy.add_task(0, torch.nn.functional.normalize(torch.randn(384), dim=0))
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    spec = EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE, vision="pooled")
+    runs = []
+    for workers in (1, 2):
+        frames: dict[int, list[np.ndarray]] = {}
+        with EnvPool(spec, workers) as pool, PolicyActor(policy, 0, np.zeros(384, np.float32), seed=3) as actor:
+            results = pool.evaluate(actor, states, [0, 1, 2], max_steps=5, seed=0,
+                                    on_frame=lambda ep, obs: frames.setdefault(ep, []).append(obs["joint_states"]))
+        runs.append((results, frames))
+    (one, frames_one), (two, frames_two) = runs
+    assert one == two and sorted(frames_one) == [0, 1, 2]
+    for episode, trajectory in frames_one.items():
+        assert len(trajectory) == 6  # the reset's observation and one per step
+        assert np.array_equal(np.stack(trajectory), np.stack(frames_two[episode])), episode
+    assert not np.array_equal(frames_one[0][-1], frames_one[0][0]), "the policy's actions moved the arm"

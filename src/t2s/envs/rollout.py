@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 from typing import Any, Protocol
 
 import numpy as np
@@ -30,6 +31,7 @@ from t2s import T2SError
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
 from t2s.envs.step_timing import StepTimer
+from t2s.seeding import derived_seed
 from t2s.threads import flush_denormals, torch_threads
 
 SETTLE_STEPS = 5
@@ -74,7 +76,9 @@ class EpisodeResult:
 class ActionSource(Protocol):
     """What evaluation needs of a policy: start an episode, then act on batches of steps."""
 
-    def start(self, slot: int) -> None: ...
+    def start(self, slot: int, seed: int) -> None:
+        """A new episode in env ``slot``; ``seed`` is the episode's (for its own sampling stream)."""
+        ...
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray: ...
 
@@ -84,7 +88,14 @@ def eval_seed(seed: int, task_id: int, episode: int) -> int:
 
 
 # -- worker side --------------------------------------------------------------------------
+#: Mesa's llvmpipe renders in the calling thread: its default, a render thread per core,
+#: only adds hand-offs when every core already runs an env (benchmarks/results/rollout.md).
+WORKER_ENV = {"LP_NUM_THREADS": "0"}
+
+
 def _worker(spec: EnvSpec, conn: Connection) -> None:
+    for name, value in WORKER_ENV.items():
+        os.environ.setdefault(name, value)  # before the first GL context; a user's setting wins
     from t2s.envs.libero_env import make_env
 
     try:
@@ -226,8 +237,8 @@ class EnvPool:
 
     def step_breakdown(self) -> dict[str, float]:
         """Milliseconds per env step in each part, over the steps evaluated since the last
-        call (``EnvSpec.profile``): the worker's parts (``StepTimer``), the policy (each
-        batched call shared by the envs it served), ``ipc + waiting`` (a step's round trip
+        call (``EnvSpec.profile``): the worker's parts (``StepTimer``), the policy,
+        ``ipc + waiting`` (a step's round trip
         minus the worker's own time) and ``episode resets`` (LIBERO's settling steps
         included), spread over the steps. With one worker the parts sum to the wall time."""
         steps, seconds = max(self._timed_steps, 1), self._seconds
@@ -249,10 +260,17 @@ class EnvPool:
     ) -> list[EpisodeResult]:
         """Run ``episodes`` (init state indices), one live episode per worker, until all end.
 
+        Each env is served as soon as its step comes back: the policy acts on that env alone
+        and sends its action while the other envs are still stepping, so no env waits for the
+        slowest one and acting overlaps stepping. Acting on one env at a time also makes
+        every episode's actions independent of the others and of timing: the same episodes
+        give the same results with any number of workers (sampling policies draw from a
+        stream per episode, ``ActionSource.start``'s seed).
+
         ``on_frame(episode, obs)`` sees every observation the policy acts on (for videos).
         """
         queue = list(episodes)[::-1]
-        live: dict[int, dict[str, Any]] = {}  # worker slot -> episode, seed, steps, obs
+        live: dict[int, dict[str, Any]] = {}  # worker slot -> episode, seed, steps, obs, sent
         results: list[EpisodeResult] = []
 
         def finish(slot: int, success: bool, failure: str) -> None:
@@ -263,9 +281,15 @@ class EnvPool:
                 on_episode(result)
 
         def observe(slot: int, obs: dict[str, np.ndarray]) -> None:
-            live[slot]["obs"] = obs
             if on_frame:
                 on_frame(live[slot]["episode"], obs)
+
+        def act(slot: int, obs: dict[str, np.ndarray]) -> None:
+            acting = time.perf_counter()
+            action = policy.act([slot], [obs])[0]
+            live[slot]["sent"] = time.perf_counter()
+            live[slot]["acting"] = live[slot]["sent"] - acting
+            self.workers[slot].send("step", action)
 
         def start(slot: int) -> None:
             while queue:
@@ -278,7 +302,8 @@ class EnvPool:
                     self._charge("episode resets", time.perf_counter() - resetting)
                 if kind == "obs":
                     observe(slot, payload[0])
-                    policy.start(slot)
+                    policy.start(slot, s)
+                    act(slot, payload[0])
                     return
                 finish(slot, False, f"reset failed: {payload}")
                 self.workers[slot].restart()
@@ -286,27 +311,24 @@ class EnvPool:
         for slot in range(len(self.workers)):
             start(slot)
         while live:
-            slots = sorted(live)
-            acting = time.perf_counter()
-            actions = policy.act(slots, [live[s]["obs"] for s in slots])
-            sent = time.perf_counter()
-            for slot, action in zip(slots, actions):  # every env steps at once, then we collect
-                self.workers[slot].send("step", action)
-            for slot in slots:
+            ready = wait([self.workers[slot].conn for slot in live])
+            for slot in [s for s in sorted(live) if self.workers[s].conn in ready]:
                 kind, payload = self.workers[slot].receive()
-                if kind == "obs" and payload[2] is not None:
-                    self._account(payload[2], (sent - acting) / len(slots), time.perf_counter() - sent)
                 live[slot]["steps"] += 1
                 if kind == "error":
                     finish(slot, False, payload)
                     self.workers[slot].restart()
                     start(slot)
                     continue
-                obs, success, _ = payload
+                obs, success, timings = payload
                 observe(slot, obs)
+                if timings is not None:
+                    self._account(timings, live[slot]["acting"], time.perf_counter() - live[slot]["sent"])
                 if success or live[slot]["steps"] >= max_steps:
                     finish(slot, success, "" if success else "timeout")
                     start(slot)
+                else:
+                    act(slot, obs)
         return sorted(results, key=lambda r: r.episode)
 
     def _account(self, worker: dict[str, float], policy: float, round_trip: float) -> None:
@@ -326,12 +348,13 @@ class PolicyActor:
     ``binary_gripper``: send the gripper command's sign, as the demonstrations do; an
     ensembled or regressed command near 0 would leave the gripper half shut.
     ``threads``: torch's intra-op threads while acting (``EvalConfig.threads``).
+    ``seed``: with the episode's seed, the seed of each episode's sampling stream.
     """
 
     def __init__(self, policy, task: int, language: np.ndarray, greedy: bool = False,
-                 binary_gripper: bool = True, threads: int | None = 1) -> None:
+                 binary_gripper: bool = True, threads: int | None = 1, seed: int = 0) -> None:
         self.policy, self.task, self.language, self.greedy = policy, task, language, greedy
-        self.binary_gripper, self.threads = binary_gripper, threads
+        self.binary_gripper, self.threads, self.seed = binary_gripper, threads, seed
         self.histories: dict[int, Any] = {}
         self._session: contextlib.ExitStack | None = None
 
@@ -348,8 +371,8 @@ class PolicyActor:
         if session is not None:
             session.close()
 
-    def start(self, slot: int) -> None:
-        self.histories[slot] = self.policy.new_history(self.language)
+    def start(self, slot: int, seed: int) -> None:
+        self.histories[slot] = self.policy.new_history(self.language, sampling_seed=derived_seed(self.seed, seed))
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
         if self._session is None:

@@ -317,16 +317,15 @@ class Evaluator:
         states = evaluation_init_states(self.results.suite, task_id)
         episodes = min(self.config.eval.episodes, len(states))
         actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language,
-                            greedy=self.config.eval.greedy, threads=self.config.eval.threads)
+                            greedy=self.config.eval.greedy, threads=self.config.eval.threads,
+                            seed=self._sampling_seed(after_task, epoch, task))  # never training's stream
         stage = "final" if epoch is None else f"epoch{epoch:03d}"
         recorder = VideoRecorder(self.video / f"after{after_task:02d}" / f"task{task:02d}-{stage}") if self.video else None
         start = time.perf_counter()
-        with torch.random.fork_rng(devices=[]):  # sampling actions never shifts training's random stream
-            torch.manual_seed(self._sampling_seed(after_task, epoch, task))
-            with algo.evaluating(task), actor:  # the actor gathers the tokens as evaluation sees them
-                episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
-                                                self.config.seed, recorder.finish if recorder else None,
-                                                recorder.frame if recorder else None)
+        with algo.evaluating(task), actor:  # the actor gathers the tokens as evaluation sees them
+            episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
+                                            self.config.seed, recorder.finish if recorder else None,
+                                            recorder.frame if recorder else None)
         return Evaluation(
             after_task=after_task, epoch=epoch, task=task, episodes=episodes,
             successes=sum(r.success for r in episode_results),

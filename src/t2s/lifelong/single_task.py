@@ -137,8 +137,7 @@ def evaluate_single(
         raise T2SError(f"{out} exists; pass --overwrite to replace it")
     policy = Policy.load(run_dir / POLICY_FILE)
     language = np.load(Path(run["features"]["path"]) / "language.npy")
-    torch.manual_seed(seed)
-    actor = PolicyActor(policy, 0, language, greedy=config.eval.greedy, threads=config.eval.threads)
+    actor = PolicyActor(policy, 0, language, greedy=config.eval.greedy, threads=config.eval.threads, seed=seed)
     spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"], config.policy.visual)
     recorder = VideoRecorder(video) if video is not None else None
     start = time.perf_counter()

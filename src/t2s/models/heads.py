@@ -14,6 +14,7 @@ time step; ``chunk = 1`` is the paper's one action per step.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -56,14 +57,21 @@ class GMMHead:
         """Whether ``predict`` draws random numbers (then a rollout depends on the torch seed)."""
         return not greedy
 
-    def predict(self, out: dict[str, Tensor], greedy: bool = False) -> Tensor:
-        """A chunk ``(..., chunk, action_dim)``: sampled as LIBERO evaluates, or the likeliest mode's mean."""
+    def predict(self, out: dict[str, Tensor], greedy: bool = False,
+                generators: Sequence[torch.Generator | None] | None = None) -> Tensor:
+        """A chunk ``(..., chunk, action_dim)``: sampled as LIBERO evaluates, or the likeliest mode's mean.
+
+        ``generators``: one random stream per row of the leading axis (None: torch's global one).
+        """
         means, stds, logits = out["means"], out["stds"], out["logits"]
         if greedy:
             mode = logits.argmax(-1)
         else:
-            mode = torch.distributions.Categorical(logits=logits).sample()
-            means = means + stds * torch.randn_like(stds)
+            rows = generators if generators is not None else [None] * len(logits)
+            mode = torch.stack([torch.multinomial(row.softmax(-1).reshape(-1, self.modes), 1, generator=g)
+                                .reshape(row.shape[:-1]) for row, g in zip(logits, rows)])
+            means = means + stds * torch.stack([torch.randn(row.shape, generator=g, dtype=row.dtype)
+                                                for row, g in zip(stds, rows)])
         index = mode[..., None, None, None].expand(*mode.shape, 1, self.chunk, self.action_dim)
         return means.gather(-3, index).squeeze(-3)
 
@@ -89,7 +97,8 @@ class MSEHead:
     def samples(self, greedy: bool) -> bool:
         return False
 
-    def predict(self, out: dict[str, Tensor], greedy: bool = False) -> Tensor:
+    def predict(self, out: dict[str, Tensor], greedy: bool = False,
+                generators: Sequence[torch.Generator | None] | None = None) -> Tensor:
         return out["actions"]
 
 

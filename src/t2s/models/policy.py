@@ -263,7 +263,8 @@ class Policy(nn.Module):
             out = self(batch, task)
         newest = torch.tensor(lengths) - 1
         rows = torch.arange(len(histories))
-        chunks = self.head.predict({k: v[rows, newest] for k, v in out.items()}, greedy).float().cpu()
+        newest_out = {k: v[rows, newest] for k, v in out.items()}
+        chunks = self.head.predict(newest_out, greedy, [h.generator for h in histories]).float().cpu()
         return torch.stack([h.ensemble(c, self.config.ensemble_decay) for h, c in zip(histories, chunks)])
 
     @contextlib.contextmanager
@@ -279,9 +280,15 @@ class Policy(nn.Module):
                 layers.enter_context(layer.frozen(task))
             yield
 
-    def new_history(self, language: Tensor | np.ndarray) -> History:
-        """An empty rollout history for the instruction embedding ``language`` (384,)."""
-        return History(torch.as_tensor(language, dtype=torch.float32), self.config.history, self.config.chunk)
+    def new_history(self, language: Tensor | np.ndarray, sampling_seed: int | None = None) -> History:
+        """An empty rollout history for the instruction embedding ``language`` (384,).
+
+        ``sampling_seed``: the rollout draws its sampled actions from its own stream, so
+        they do not depend on the other rollouts acted on beside it (None: torch's global one).
+        """
+        generator = None if sampling_seed is None else torch.Generator().manual_seed(sampling_seed)
+        return History(torch.as_tensor(language, dtype=torch.float32), self.config.history, self.config.chunk,
+                       generator)
 
     # ------------------------------------------------------------------ batches
 
@@ -475,8 +482,9 @@ class History:
     ``ensemble`` averages them (temporal ensembling as in ACT).
     """
 
-    def __init__(self, language: Tensor, length: int, chunk: int) -> None:
+    def __init__(self, language: Tensor, length: int, chunk: int, generator: torch.Generator | None = None) -> None:
         self.language = language
+        self.generator = generator  # this rollout's sampling stream (None: torch's global one)
         self.steps: deque[dict[str, Tensor]] = deque(maxlen=length)
         self.step = -1  # index of the newest observation in the episode
         self.chunk = chunk
