@@ -4,8 +4,9 @@ For a run profile's policy (T2S and its nn.Linear twin) training on one task's r
 feature cache, each step of ``train_task``'s loop is split into its parts, timed with
 ``perf_counter`` around each: ``batch`` (gathering the windows from the memory-mapped
 cache), ``noise`` (input noise, ``perturb``), ``forward`` (the loss), ``backward``,
-``clip`` (gradient clipping) and ``optimizer`` (AdamW step and the LR schedule). Overhead =
-batch + noise, as a share of the step. Variants alternate, --reps times; medians.
+``clip`` (gradient clipping) and ``optimizer`` (AdamW step and the LR schedule; T2S also
+with AdamW's unfused default, as training ran before). Overhead = batch + noise, as a
+share of the step. Variants alternate, --reps times; medians.
 
 Run:  .venv/bin/python benchmarks/training_step.py --data data/demos_action_noise0.1/libero_goal [--task 0]
           [--profile laptop] [--reps 5] [--steps 30]
@@ -35,10 +36,14 @@ RESULTS = Path(__file__).resolve().parent / "results"
 PARTS = ("batch", "noise", "forward", "backward", "clip", "optimizer")
 
 
-def step_parts(policy, data: WindowDataset, config, steps: int, seed: int) -> dict[str, float]:
-    """Median seconds per part over ``steps`` training steps of ``train_task``'s loop."""
+def step_parts(policy, data: WindowDataset, config, steps: int, seed: int, fused: bool = True) -> dict[str, float]:
+    """Median seconds per part over ``steps`` training steps of ``train_task``'s loop
+    (``fused=False``: AdamW's default per-tensor loops, what training used before)."""
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     optimizer, schedule = make_optimizer(params, config, steps)
+    if not fused:
+        optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
     batches = data.batches(config.batch_size, np.random.default_rng(seed))
     times: dict[str, list[float]] = {p: [] for p in PARTS}
     policy.train()
@@ -79,13 +84,14 @@ def main() -> None:
     data = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
     t2s = T2SPolicy(config.policy, 10)
     t2s.add_task(0, torch.as_tensor(features.language))
-    variants = {"Linear twin": LinearPolicy(config.policy), "T2S": t2s}
-    for policy in variants.values():
+    twin = LinearPolicy(config.policy)
+    for policy in (twin, t2s):
         policy.fit_proprio_normalisation(features.proprio)
+    variants = {"Linear twin": (twin, True), "T2S": (t2s, True), "T2S, AdamW unfused (before)": (t2s, False)}
     runs = {name: [] for name in variants}
     for rep in range(args.reps):
-        for name, policy in variants.items():
-            runs[name].append(step_parts(policy, data, config.train, args.steps, seed=rep))
+        for name, (policy, fused) in variants.items():
+            runs[name].append(step_parts(policy, data, config.train, args.steps, seed=rep, fused=fused))
     lines = [
         "# Training-step benchmark: where a step on cached features goes", "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "

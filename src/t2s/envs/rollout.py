@@ -1,9 +1,10 @@
-"""Parallel evaluation: W env processes, one batched policy in the main process.
+"""Parallel evaluation: W env processes, the policy in the main process.
 
 Each worker process holds one environment of the task (built once, reset between
 episodes without a rebuild) and answers ``reset``/``step`` messages with the observation
-a policy needs. The main process encodes the live envs' camera images in one encoder call
-and runs the policy once per step for all of them, so W envs cost one forward, not W.
+a policy needs, its cameras encoded (``EnvSpec.vision``). The main process acts on each
+env as soon as its step returns (``EnvPool.evaluate``), so stepping and acting overlap and
+an episode never depends on the other envs.
 
 Episode i starts from the suite's evaluation init state i, reset with a seed derived from
 (run seed, task, i) — LIBERO places its fixtures at reset, outside the state, so the seed
@@ -49,7 +50,7 @@ class EnvSpec:
     encodes its two cameras into, next to the images; None sends images only.
 
     Encoding in the workers runs it in parallel: in the main process it was the largest
-    part of each lockstep (4 images ≈ 30 ms against ≈ 6 ms for the policy on 2 envs).
+    part of each step (4 images ≈ 30 ms against ≈ 6 ms for the policy on 2 envs).
     """
 
     suite: str

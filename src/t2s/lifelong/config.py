@@ -43,7 +43,7 @@ class EvalConfig:
     episodes: int = 20
     max_steps: int = 600
     every: int = 5  # evaluate the current task every N epochs (and after epoch 1 and the last)
-    workers: int = 2  # env processes; the policy runs batched in the main process
+    workers: int = 2  # env processes; the policy acts in the main process (results do not depend on W)
     # Intra-op threads of the policy in the main process, which shares the cores with the env
     # workers (they encode their cameras on one thread each): with more, every op waits for
     # a descheduled thread.

@@ -108,8 +108,8 @@ def _invariant_md(run: RunResults) -> list[str]:
         return [f"**No-forgetting audit FAILED**: earlier tasks' outputs changed while learning task(s) "
                 f"{changed} (checked {checked}); this is a bug, please report it.", ""]
     return [f"No-forgetting audit: every earlier task's outputs on a fixed probe batch were bit-identical "
-            f"{checked}: a change in an earlier task's success comes from the evaluation (sampled actions, "
-            "float rounding in batched acting), not from forgetting.", ""]
+            f"{checked}: a change in an earlier task's success comes from the evaluation (a sampling head's "
+            "actions, drawn afresh at each evaluation), not from forgetting.", ""]
 
 
 def write_report(run_dirs: list[Path], out: Path) -> Path:
