@@ -75,7 +75,8 @@ class EpisodeResult:
 
 
 class ActionSource(Protocol):
-    """What evaluation needs of a policy: start an episode, then act on batches of steps."""
+    """What evaluation needs of a policy: start an episode, then act on its steps
+    (``EnvPool.evaluate`` passes one env at a time)."""
 
     def start(self, slot: int, seed: int) -> None:
         """A new episode in env ``slot``; ``seed`` is the episode's (for its own sampling stream)."""
@@ -239,9 +240,9 @@ class EnvPool:
     def step_breakdown(self) -> dict[str, float]:
         """Milliseconds per env step in each part, over the steps evaluated since the last
         call (``EnvSpec.profile``): the worker's parts (``StepTimer``), the policy,
-        ``ipc + waiting`` (a step's round trip
-        minus the worker's own time) and ``episode resets`` (LIBERO's settling steps
-        included), spread over the steps. With one worker the parts sum to the wall time."""
+        ``ipc + waiting`` (a step's round trip minus the worker's own time) and ``episode
+        resets`` (LIBERO's settling steps included), spread over the steps. With one worker
+        the parts sum to the wall time."""
         steps, seconds = max(self._timed_steps, 1), self._seconds
         self._seconds, self._timed_steps = {}, 0
         return {part: 1000 * total / steps for part, total in seconds.items()}

@@ -31,8 +31,8 @@ class EpochStats:
 
 
 def make_optimizer(params: list[nn.Parameter], config: TrainConfig, total_steps: int):
-    # fused: one kernel over all tensors; the default per-tensor loops took 4.3 ms of a 31 ms
-    # laptop T2S step, fused 1.3 (benchmarks/results/training_step.md)
+    # fused: one kernel over all tensors; the default per-tensor loops took 7.9 ms of a
+    # 40.9 ms laptop T2S step, fused 2.5 (benchmarks/results/training_step.md)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     floor = config.lr_min / config.lr
 

@@ -54,7 +54,7 @@ class GMMHead:
         return (nll * steps).sum() / steps.sum().clamp_min(1)
 
     def samples(self, greedy: bool) -> bool:
-        """Whether ``predict`` draws random numbers (then a rollout depends on the torch seed)."""
+        """Whether ``predict`` draws random numbers (then a rollout depends on its sampling seed)."""
         return not greedy
 
     def predict(self, out: dict[str, Tensor], greedy: bool = False,
