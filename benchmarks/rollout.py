@@ -10,7 +10,7 @@ Variants, each in a fresh process, alternated ``--reps`` times (medians):
   10th task of a 10-task pool) batched over the live envs in the main process;
 - ``eval_2_workers_baseline``: the same evaluation run by the code of ``--baseline``
   (default: the commit the throughput issue was filed at), checked out in a temporary git
-  worktree, and ``eval_2_workers@COMMIT`` for the intermediate commits in ``STEPS``;
+  worktree, and ``eval_2_workers@COMMIT`` for the intermediate commits in ``INTERMEDIATE_COMMITS``;
 - levers (``LEVERS``): the same evaluation with one change undone or tried.
 
 ``breakdown_ms``: one worker in closed loop with ``EnvSpec.profile`` (``t2s.envs.step_timing``):
@@ -48,7 +48,7 @@ LEVERS: dict[str, tuple[dict[str, str], str]] = {
         {"LP_NUM_THREADS": str(os.cpu_count())}, "Mesa's default back: llvmpipe renders with a thread per core"),
 }
 #: Later commits measured like the baseline, to attribute the gain to its steps.
-STEPS = {"cdce77f": "T2S acts in Policy.acting; lockstep envs, llvmpipe threads"}
+INTERMEDIATE_COMMITS = {"cdce77f": "T2S acts in Policy.acting; lockstep envs, llvmpipe threads"}
 
 
 # -- measurements, each run in a child process (``--child``) ---------------------------------
@@ -168,7 +168,7 @@ def main() -> None:
     steps = {"steps": args.steps}
     rates: dict[str, list[float]] = {}
     breakdowns: list[dict] = []
-    with checkout(args.baseline, *STEPS) as (baseline_src, *step_srcs):
+    with checkout(args.baseline, *INTERMEDIATE_COMMITS) as (baseline_src, *step_srcs):
         variants = {
             "upstream_loop": lambda: run_child("upstream_loop", args, src, steps=args.upstream_steps),
             "raw_loop": lambda: run_child("raw_loop", args, src, **steps),
@@ -176,7 +176,7 @@ def main() -> None:
             "eval_2_workers": lambda: run_child("evaluation", args, src, workers=2, **steps),
             "eval_2_workers_baseline": lambda: run_child("evaluation", args, baseline_src, workers=2, **steps),
             **{f"eval_2_workers@{commit}": (lambda path=path: run_child("evaluation", args, path, workers=2, **steps))
-               for commit, path in zip(STEPS, step_srcs)},
+               for commit, path in zip(INTERMEDIATE_COMMITS, step_srcs)},
             **{name: (lambda env=env: run_child("evaluation", args, src, env, workers=2, **steps))
                for name, (env, _) in LEVERS.items()},
         }
@@ -206,7 +206,7 @@ def write_markdown(r: dict, args: argparse.Namespace) -> None:
     base = r["eval_2_workers_baseline_steps_per_s"]
     names = [k.removesuffix("_steps_per_s") for k in r if k.endswith("_steps_per_s")]
     lever_notes = {name: note for name, (_, note) in LEVERS.items()} | {
-        f"eval_2_workers@{commit}": note for commit, note in STEPS.items()}
+        f"eval_2_workers@{commit}": note for commit, note in INTERMEDIATE_COMMITS.items()}
     lines = [
         "# Rollout benchmark: where a step goes; evaluation against LIBERO and the baseline commit", "",
         f"Machine: {r['machine']}; load average at start {r['load_at_start']}. {args.suite} task {args.task}, "
