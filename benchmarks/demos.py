@@ -29,14 +29,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from t2s.files import atomic_path, write_text
-from t2s.data.generate import DatasetSpec, GenerateRequest, episode_seed, file_meta, generate, render_demo
+from t2s.data.generate import DatasetSpec, GenerateRequest, episode_seed, generate
 from t2s.data.hdf5 import write_demo_file
+from t2s.data.libero_schema import file_meta, render_demo
 from t2s.envs.experts import rollout_expert
 from t2s.envs.gl import renderer_string
 from t2s.envs.libero_env import make_env
 from t2s.envs.render_profiles import RENDER_PROFILES
 from t2s.envs.suites import parse_task_ids
+from t2s.files import atomic_path, write_text
 from t2s.provenance import provenance
 
 SIZE = 128
@@ -89,7 +90,8 @@ def part_a(suite: str, task_ids: list[int], demos: int, tmp: Path) -> dict:
         "env_replay_s_per_attempt_median": statistics.median(replays),
         "attempt_over_env_replay_median": statistics.median(a / r for a, r in zip(stage1, replays)),
         "stage2_s_per_demo_median": {p: statistics.median(v) for p, v in stage2.items()},
-        "stage2_ms_per_step_median": {p: 1000 * statistics.median(v) / statistics.median(steps) for p, v in stage2.items()},
+        "stage2_ms_per_step_median": {p: 1000 * statistics.median(v) / statistics.median(steps)
+                                      for p, v in stage2.items()},
         "env_build_s_median": {k: statistics.median(v) for k, v in builds.items()},
     }
 
@@ -109,7 +111,8 @@ def part_b(suite: str, task_ids: list[int], demos: int, workers: int, tmp: Path)
     """The real generator with `workers` processes, per profile; suite time extrapolated."""
     out = {}
     for profile in RENDER_PROFILES:
-        req = GenerateRequest(suite, task_ids, demos, tmp / profile, DatasetSpec(render_profile=profile, image_size=SIZE), workers)
+        req = GenerateRequest(suite, task_ids, demos, tmp / profile,
+                              DatasetSpec(render_profile=profile, image_size=SIZE), workers)
         report = generate(req)
         n = demos * len(task_ids)
         s1, s2 = report.stage1_s / n, report.stage2_s / n
@@ -125,7 +128,9 @@ def part_b(suite: str, task_ids: list[int], demos: int, workers: int, tmp: Path)
 
 
 def machine() -> dict:
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), platform.processor())
+    with open("/proc/cpuinfo") as cpuinfo:
+        cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
+                   platform.processor())
     return {"cpu": cpu, "cores": os.cpu_count(), "gl_renderer": renderer_string(), "python": platform.python_version(),
             "load_average_at_start": os.getloadavg()}
 
@@ -152,18 +157,22 @@ def markdown(res: dict) -> str:
         "",
         "| stage | upstream | fast |",
         "|---|---|---|",
-        f"| 1: expert rollout, no cameras (s/attempt) | {a['stage1_s_per_attempt_median']:.2f} | (same: no rendering) |",
+        f"| 1: expert rollout, no cameras (s/attempt) | {a['stage1_s_per_attempt_median']:.2f} | "
+        "(same: no rendering) |",
         f"| 1: the env alone stepping the same actions (s/attempt) | {a['env_replay_s_per_attempt_median']:.2f} | "
         f"(attempt / env: {a['attempt_over_env_replay_median']:.2f}×) |",
-        f"| 2: render {SIZE}px + write (s/demo) | {a['stage2_s_per_demo_median']['upstream']:.2f} | {a['stage2_s_per_demo_median']['fast']:.2f} |",
-        f"| 2: per step, both cameras (ms) | {a['stage2_ms_per_step_median']['upstream']:.0f} | {a['stage2_ms_per_step_median']['fast']:.0f} |",
+        f"| 2: render {SIZE}px + write (s/demo) | {a['stage2_s_per_demo_median']['upstream']:.2f} | "
+        f"{a['stage2_s_per_demo_median']['fast']:.2f} |",
+        f"| 2: per step, both cameras (ms) | {a['stage2_ms_per_step_median']['upstream']:.0f} | "
+        f"{a['stage2_ms_per_step_median']['fast']:.0f} |",
         f"| env construction (s) | {a['env_build_s_median']['upstream']:.1f} | {a['env_build_s_median']['fast']:.1f} |",
         "",
         f"Env construction without cameras: {a['env_build_s_median']['no_cameras']:.1f} s.",
         "",
         f"## Part B: `generate` with {res['workers']} workers, wall seconds per demo (everything included)",
         "",
-        "| profile | demos | stage 1 (s/demo) | stage 2 (s/demo) | whole suite, 10 tasks x 50 demos (h, EXTRAPOLATED) |",
+        "| profile | demos | stage 1 (s/demo) | stage 2 (s/demo) | "
+        "whole suite, 10 tasks x 50 demos (h, EXTRAPOLATED) |",
         "|---|---|---|---|---|",
     ]
     for profile, row in b.items():

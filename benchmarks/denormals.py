@@ -20,8 +20,8 @@ import time
 
 import torch
 import torch.nn.functional as F
-from policy_fit import write_results
 
+from policy_fit import write_results
 from t2s.models import PolicyConfig, T2SPolicy
 
 

@@ -31,8 +31,8 @@ import onnxruntime
 import torch
 
 from t2s.models.encoders import LanguageEncoder, VisionEncoder
-from t2s.threads import torch_threads
 from t2s.models.encoders.vision import _FeatureMap
+from t2s.threads import torch_threads
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BATCHES = (1, 16, 64)
@@ -101,7 +101,7 @@ def bench_vision(reps: int, cache_dir: Path | None, threads: int | None) -> dict
     for _ in range(reps):
         for batch in BATCHES:
             for name, fn in variants.items():
-                times[name][batch].append(seconds(lambda: fn(images[:batch])) * 1000 / batch)
+                times[name][batch].append(seconds(lambda fn=fn, batch=batch: fn(images[:batch])) * 1000 / batch)
     return {v: {b: statistics.median(t) for b, t in per.items()} for v, per in times.items()}
 
 
@@ -134,7 +134,8 @@ def markdown(report: dict) -> str:
         "# Encoder benchmark",
         "",
         f"Machine: {m['cpu']} ({m['cores']} cores, shared), torch {m['torch']}, "
-        f"onnxruntime {m['onnxruntime']}, intra-op threads {m['threads']}; load average at start {m['loadavg']}, at end {report['loadavg_end']}.",
+        f"onnxruntime {m['onnxruntime']}, intra-op threads {m['threads']}; load average at start {m['loadavg']}, "
+        f"at end {report['loadavg_end']}.",
         "",
         f"Command: `{report['command']}` — median of {report['reps']} interleaved runs.",
         "",
@@ -164,7 +165,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: the backends')")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    command = f"python benchmarks/encoders.py --reps {args.reps}" + (f" --threads {args.threads}" if args.threads else "")
+    command = f"python benchmarks/encoders.py --reps {args.reps}" + (
+        f" --threads {args.threads}" if args.threads else "")
     report = {"machine": machine(args.threads), "reps": args.reps, "command": command}
     report["vision"] = bench_vision(args.reps, args.cache_dir, args.threads)
     report["language"] = bench_language(args.reps, args.threads)

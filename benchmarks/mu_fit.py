@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from policy_fit import fit_config, greedy_mse, write_results
 
+from policy_fit import fit_config, greedy_mse, write_results
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import load_features
 from t2s.lifelong.trainer import train_task
@@ -51,7 +51,8 @@ def learn_in_order(features: list, mu: float, normalisation: str, epochs: int,
         layers = policy.token_report()[k]
         specific = sum(row.specific for row in layers.values())
         active = sum(row.specific + row.shared for row in layers.values())
-        rows.append((specific / active, before, fresh_share(policy, data, k), float(greedy_mse(policy, data, k).mean())))
+        rows.append((specific / active, before, fresh_share(policy, data, k),
+                     float(greedy_mse(policy, data, k).mean())))
     return rows
 
 
@@ -81,7 +82,8 @@ def main() -> None:
     ]
     for mu in (float(m) for m in args.mu.split(",")):
         rows = learn_in_order(features, mu, args.normalisation, args.epochs, args.lr)
-        lines.append(f"| {mu:g} | " + " | ".join(f"{100 * trained:.0f} %; {100 * a:.0f} → {100 * b:.0f} %; MSE {mse:.4f}"
+        lines.append(f"| {mu:g} | " + " | ".join(f"{100 * trained:.0f} %; {100 * a:.0f} → {100 * b:.0f} %; "
+                                                f"MSE {mse:.4f}"
                                                 for trained, a, b, mse in rows) + " |")
         print(lines[-1], flush=True)
     write_results("mu_fit.md", lines)

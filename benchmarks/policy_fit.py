@@ -30,7 +30,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 #: for 10 tasks gives the first task the j tokens most similar to its instruction out of
 #: 10·j, as in a lifelong run; planned for 1 task, all of them (as `t2s train`).
 VARIANTS = {
-    "T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)": ("t2s", {"normalisation": "softmax"}, 1),
+    "T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)":
+        ("t2s", {"normalisation": "softmax"}, 1),
     "T2S, L2-norm + GeLU (Tokenformer's other Θ)": ("t2s", {"normalisation": "l2_gelu"}, 1),
     "T2S, softmax, first task of a pool planned for 10": ("t2s", {"normalisation": "softmax"}, 10),
     "T2S, L2-norm + GeLU, first task of a pool planned for 10": ("t2s", {"normalisation": "l2_gelu"}, 10),
@@ -38,7 +39,8 @@ VARIANTS = {
 }
 
 
-def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int, lr: float) -> tuple[np.ndarray, float, float]:
+def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int,
+        lr: float) -> tuple[np.ndarray, float, float]:
     config = PolicyConfig.profile("laptop", **overrides)
     torch.manual_seed(0)
     policy = T2SPolicy(config, num_tasks) if kind == "t2s" else LinearPolicy(config)
@@ -83,7 +85,8 @@ def main() -> None:
         f"{args.epochs} epochs, lr {args.lr}, batch 64; load average {load}.",
         f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} --task {features.task_id} "
         f"--epochs {args.epochs} --lr {args.lr}`", "",
-        "| variant | MSE x, y, z | MSE gripper | mean MSE (7 dims) | final loss | train s |", "|---|---|---|---|---|---|",
+        "| variant | MSE x, y, z | MSE gripper | mean MSE (7 dims) | final loss | train s |",
+        "|---|---|---|---|---|---|",
         f"| predicting the mean (action variance) | {', '.join(f'{v:.3f}' for v in variance[:3])} | "
         f"{variance[6]:.3f} | {variance.mean():.4f} | | |",
     ]

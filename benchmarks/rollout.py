@@ -186,7 +186,8 @@ def main() -> None:
             breakdowns.append(run_child("evaluation", args, src, workers=1, profile=True, **steps))
             print(f"rep {rep + 1}/{args.reps}:", {k: round(v[-1], 2) for k, v in rates.items()}, flush=True)
     med = {k: statistics.median(v) for k, v in rates.items()}
-    parts = sorted({p for b in breakdowns for p in b["breakdown_ms"]}, key=lambda p: -breakdowns[0]["breakdown_ms"].get(p, 0))
+    parts = sorted({p for b in breakdowns for p in b["breakdown_ms"]},
+                   key=lambda p: -breakdowns[0]["breakdown_ms"].get(p, 0))
     breakdown = {p: statistics.median(b["breakdown_ms"].get(p, 0.0) for b in breakdowns) for p in parts}
     wall = statistics.median(b["ms_per_step"] for b in breakdowns)
     result = {f"{k}_steps_per_s": v for k, v in med.items()} | {
@@ -218,9 +219,11 @@ def write_markdown(r: dict, args: argparse.Namespace) -> None:
         *[f"| {n}{' — ' + lever_notes[n] if n in lever_notes else ''} | {r[n + '_steps_per_s']:.2f} | "
           f"{r[n + '_steps_per_s'] / up:.1f}× | {r[n + '_steps_per_s'] / base:.2f}× |" for n in names], "",
         f"Where a closed-loop step goes (1 worker, `EnvSpec.profile`; the parts sum to "
-        f"{sum(r['breakdown_ms'].values()):.1f} ms against {r['breakdown_wall_ms_per_step']:.1f} ms measured per step):", "",
+        f"{sum(r['breakdown_ms'].values()):.1f} ms against {r['breakdown_wall_ms_per_step']:.1f} ms "
+        "measured per step):", "",
         "| part | ms per env step | share |", "|---|---|---|",
-        *[f"| {p} | {ms:.2f} | {100 * ms / r['breakdown_wall_ms_per_step']:.0f}% |" for p, ms in r["breakdown_ms"].items()],
+        *[f"| {p} | {ms:.2f} | {100 * ms / r['breakdown_wall_ms_per_step']:.0f}% |"
+          for p, ms in r["breakdown_ms"].items()],
     ]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "rollout.md").write_text("\n".join(lines) + "\n")

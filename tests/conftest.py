@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 
 def video_frames(path: Path) -> int:
@@ -29,6 +32,39 @@ def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
         timeout=timeout,
         env={**os.environ, "COLUMNS": "200"},
     )
+
+
+class Interrupted(Exception):
+    """What the stand-in raises to cut a run short, as a crash or a kill would."""
+
+
+class HashEvaluator:
+    """Stands in for the simulator (``t2s.lifelong.evaluation.Evaluator``): episode i succeeds
+    iff bit i of a hash of the policy's outputs for the task on a fixed probe is set, so an
+    evaluation changes exactly when what the policy does for the task changes. ``fail_at``:
+    the n-th evaluation raises :class:`Interrupted` instead, as a crash there would."""
+
+    may_copy = True
+
+    def __init__(self, fail_at: int | None = None) -> None:
+        self.calls, self.fail_at = 0, fail_at
+
+    def evaluate(self, policy, job) -> tuple[list, float]:
+        from t2s.envs.rollout import EpisodeResult
+
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise Interrupted
+        probe = policy.dummy_batch(2, policy.config.history, seed=0)
+        probe["language"] = torch.as_tensor(job.language, dtype=torch.float32).expand(2, -1)
+        with policy.acting(job.task):
+            features = policy(probe, job.task)["features"].numpy()
+        digest = hashlib.sha256(features.tobytes() + repr((job.seed, job.first_state)).encode()).digest()
+        bits = np.unpackbits(np.frombuffer(digest, np.uint8))
+        return [EpisodeResult(job.first_state + i, job.seed, bool(bits[i]), i + 1) for i in range(job.episodes)], 0.0
+
+    def close(self) -> None:
+        pass
 
 
 @pytest.fixture(scope="session")

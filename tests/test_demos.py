@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 from t2s import T2SError
-from t2s.data import DemoFile, check_same_render_profile
+from t2s.data import DemoFile
 from t2s.data.generate import MANIFEST, PARTIAL_DIR, DatasetSpec, GenerateRequest, demo_file_path, generate
+from t2s.envs.libero_env import OBS_SOURCES
+from t2s.envs.render_profiles import check_same_render_profile
 from t2s.envs.suites import get_task
 
 SUITE, TASK = "libero_object", 0
@@ -46,14 +48,16 @@ def write_official_fixture(path: Path, lengths=(5, 4), size=(6, 8), state_dim=12
             obs = g.create_group("obs")
             obs.create_dataset("agentview_rgb", data=img[:, ::-1], chunks=(1, *size, 3), compression="gzip")
             obs.create_dataset("eye_in_hand_rgb", data=img[:, ::-1])
-            for key, width in (("joint_states", 7), ("gripper_states", 2), ("ee_pos", 3), ("ee_ori", 3), ("ee_states", 6)):
+            for key, width in (("joint_states", 7), ("gripper_states", 2), ("ee_pos", 3), ("ee_ori", 3),
+                               ("ee_states", 6)):
                 obs.create_dataset(key, data=rng.normal(size=(t, width)))
             g.attrs["num_samples"] = t
             g.attrs["init_state"] = states[0]
             g.attrs["model_file"] = "<mujoco/>"
         data.attrs["env_name"] = "Libero_Floor_Manipulation"
         data.attrs["problem_info"] = json.dumps(
-            {"problem_name": "libero_floor_manipulation", "domain_name": "robosuite", "language_instruction": "pick the soup"}
+            {"problem_name": "libero_floor_manipulation", "domain_name": "robosuite",
+             "language_instruction": "pick the soup"}
         )
         data.attrs["bddl_file_name"] = "libero/libero/bddl_files/libero_object/pick.bddl"
         data.attrs["bddl_file_content"] = "(define (problem LIBERO_Floor_Manipulation))"
@@ -109,7 +113,8 @@ def _replace(f: h5py.File, key: str, data: np.ndarray) -> None:
     [
         (lambda f: f["data/demo_1/obs"].__delitem__("ee_pos"), ["demo_1/obs/ee_pos", "missing"]),
         (lambda f: _replace(f, "data/demo_0/actions", np.zeros((5, 6))), ["demo_0/actions", "(5, 6)"]),
-        (lambda f: _replace(f, "data/demo_0/obs/joint_states", np.zeros((3, 7))), ["demo_0/obs/joint_states", "num_samples = 5"]),
+        (lambda f: _replace(f, "data/demo_0/obs/joint_states", np.zeros((3, 7))),
+         ["demo_0/obs/joint_states", "num_samples = 5"]),
         (lambda f: _replace(f, "data/demo_1/states", np.zeros((4, 13))), ["demo_1/states", "other demos"]),
         (lambda f: f["data"].attrs.__delitem__("macros_image_convention"), ["macros_image_convention"]),
         (lambda f: f["data"].attrs.__setitem__("total", 3), ["total"]),
@@ -132,7 +137,8 @@ def test_truncated_file_is_a_clear_error_and_info_exits_nonzero(official):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(T2SError, match="truncated or corrupted"):
         DemoFile(path)
-    out = subprocess.run([sys.executable, "-m", "t2s.cli.main", "demos", "info", str(path)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "t2s.cli.main", "demos", "info", str(path)],
+                         capture_output=True, text=True)
     assert out.returncode == 2
     assert "truncated" in out.stderr and "Traceback" not in out.stderr + out.stdout
 
@@ -169,7 +175,8 @@ def test_replaying_states_reproduces_rollout_proprioception():
         seen = {k: [] for k in ("joint_states", "gripper_states", "ee_pos")}
         for state in ep.states:
             obs = replay.set_state(state)
-            for key, src in (("joint_states", "robot0_joint_pos"), ("gripper_states", "robot0_gripper_qpos"), ("ee_pos", "robot0_eef_pos")):
+            for key, src in (("joint_states", "robot0_joint_pos"), ("gripper_states", "robot0_gripper_qpos"),
+                             ("ee_pos", "robot0_eef_pos")):
                 seen[key].append(obs[src])
     # Joint and gripper positions are read from the state itself: exact. robosuite's
     # step() returns the end-effector pose computed before the last physics substep
@@ -178,6 +185,34 @@ def test_replaying_states_reproduces_rollout_proprioception():
     for key, values in seen.items():
         atol = 1e-3 if key == "ee_pos" else 1e-9
         np.testing.assert_allclose(np.array(values), ep.proprio[key], rtol=0, atol=atol, err_msg=key)
+
+
+@pytest.mark.slow
+def test_a_file_rebuilds_the_env_that_rendered_it_from_its_stored_env_args(small_demos: Path):
+    """LIBERO's own scripts rebuild an env from a file as ``TASK_MAPPING[problem](**env_kwargs)``."""
+    from libero.libero.envs import TASK_MAPPING
+
+    from t2s.envs.libero_env import make_env
+
+    (path,) = small_demos.glob("*_demo.hdf5")
+    with DemoFile(path) as f:
+        args, demo = f.meta.env_args, f.read(0)
+    with make_env("libero_goal", 8, cameras=True, image_size=demo.obs["agentview_rgb"].shape[1]) as env:
+        assert json.loads(json.dumps(env.serialize())) == args  # exactly what the env says it was built with
+    kwargs = args["env_kwargs"]
+    assert kwargs["initialization_noise"] == {"magnitude": 0.02, "type": "gaussian"}
+    rebuilt = TASK_MAPPING[args["problem_name"]](**{**kwargs, "has_offscreen_renderer": False,
+                                                    "use_camera_obs": False})
+    try:
+        rebuilt.reset()
+        for t in (0, len(demo.states) // 2, len(demo.states) - 1):
+            rebuilt.sim.set_state_from_flattened(demo.states[t])
+            rebuilt.sim.forward()
+            obs = rebuilt._get_observations(force_update=True)
+            for key in ("joint_states", "gripper_states", "ee_pos"):
+                np.testing.assert_allclose(obs[OBS_SOURCES[key]], demo.obs[key][t], rtol=0, atol=1e-9, err_msg=key)
+    finally:
+        rebuilt.close()
 
 
 def _request(out: Path, n: int, **spec) -> GenerateRequest:

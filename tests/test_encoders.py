@@ -35,7 +35,8 @@ def test_language_embeddings_are_unit_norm_384d(language):
 
 
 def test_language_is_deterministic_and_independent_of_batch(language):
-    texts = ["put the bowl on the plate", "pick up the black bowl between the plate and the ramekin and place it on the plate"]
+    texts = ["put the bowl on the plate",
+             "pick up the black bowl between the plate and the ramekin and place it on the plate"]
     first = language.encode(texts)
     assert np.array_equal(first, language.encode(texts))
     assert np.array_equal(first[1], language.encode(texts[1:])[0])

@@ -7,9 +7,10 @@ import pytest
 
 from t2s import T2SError
 from t2s.envs import make_env
-from t2s.envs.suites import PAPER_SUITES, evaluation_init_states, available_suites, get_task, list_tasks, parse_task_ids
+from t2s.envs.suites import PAPER_SUITES, available_suites, evaluation_init_states, get_task, list_tasks, parse_task_ids
 
-PROPRIO_SHAPES = {"robot0_joint_pos": (7,), "robot0_gripper_qpos": (2,), "robot0_eef_pos": (3,), "robot0_eef_quat": (4,)}
+PROPRIO_SHAPES = {"robot0_joint_pos": (7,), "robot0_gripper_qpos": (2,), "robot0_eef_pos": (3,),
+                  "robot0_eef_quat": (4,)}
 
 
 def test_paper_suites_have_ten_tasks_with_instructions():

@@ -7,7 +7,7 @@ import pytest
 
 from t2s import T2SError
 from t2s.envs.experts import make_expert, rollout_expert
-from t2s.envs.experts.articulated import find_drawer, make_articulated_expert
+from t2s.envs.experts.articulated import articulated_script, find_drawer
 from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.scene import Scene
 from t2s.envs.libero_env import make_env
@@ -49,6 +49,5 @@ def test_drawer_geometry_is_read_from_the_simulator() -> None:
 
 def test_goal_without_articulated_skill_is_a_clear_error() -> None:
     """``On bowl plate`` (an object, not a table region) is not for these experts."""
-    with make_env("libero_goal", 8, cameras=False) as env:
-        with pytest.raises(T2SError, match="needs a skill"):
-            make_articulated_expert(env)
+    with make_env("libero_goal", 8, cameras=False) as env, pytest.raises(T2SError, match="needs a skill"):
+        articulated_script(Scene(env))

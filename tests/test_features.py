@@ -8,8 +8,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import SMALL_DEMOS, SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 
+from conftest import SMALL_DEMOS, SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 from t2s import T2SError
 from t2s.data import DemoFile
 from t2s.data.features import PARTIAL_SUFFIX, build_features, load_features, open_features
@@ -82,7 +82,8 @@ def test_interrupted_build_resumes_at_the_first_unfinished_demo(small_demos: Pat
     assert now and not partial.exists()
     assert np.all(features.agentview[0] == 7.0), "demo 0 was encoded again"
     second = features.episode_starts[1]
-    assert np.all(np.isfinite(features.agentview[second:])) and np.abs(features.agentview[second:].astype(np.float32)).sum() > 0
+    assert (np.all(np.isfinite(features.agentview[second:]))
+            and np.abs(features.agentview[second:].astype(np.float32)).sum() > 0)
 
 
 def test_damaged_cache_is_a_clear_error(built, tmp_path: Path):

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 from t2s import T2SError
 from t2s.data.features import build_features
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RESULTS_FILE, RunResults
-from t2s.lifelong.runner import RunRequest, checkpoint_path, resume_run, start_run
+from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
 
 #: Two "tasks" of the run: the same demos learnt twice (positions 0 and 1), so two real
 #: tasks' worth of protocol runs on one small dataset.
@@ -31,6 +31,14 @@ TASKS = [SMALL_TASK, SMALL_TASK]
 def data(small_demos: Path) -> Path:
     build_features(small_demos)
     return small_demos
+
+
+def start_run(request: RunRequest) -> RunResults:
+    return LifelongRun.start(request).run()
+
+
+def resume_run(out: Path) -> RunResults:
+    return LifelongRun.open(out).run()
 
 
 def _request(data: Path, out: Path, algo: str, **options) -> RunRequest:
@@ -146,15 +154,14 @@ def test_t2s_train_trains_what_task_0_of_a_one_task_run_trains(data: Path, tmp_p
                                                                architecture: str):
     """The same seeds: dropout and input noise draw from torch's generator, so a seed mismatch
     shows; the run's in-training evaluation between the epochs must not shift the draws."""
-    from t2s.lifelong.single_task import POLICY_FILE, train_single
-    from t2s.models.policy import Policy
+    from t2s.lifelong.single_task import train_single
 
     request = _configured(_request(data, tmp_path / "run", algo), policy={"dropout": 0.1}, train={"epochs": 2,
                           "feature_noise": 0.1, "proprio_noise": 0.2})
     start_run(replace(request, task_ids=[SMALL_TASK]))
     train_single(SMALL_SUITE, SMALL_TASK, data, tmp_path / "single", request.config, architecture=architecture)
     run = torch.load(checkpoint_path(tmp_path / "run", 0), weights_only=False)["policy"]
-    single = Policy.load(tmp_path / "single" / POLICY_FILE).state_dict()
+    single = torch.load(checkpoint_path(tmp_path / "single", 0), weights_only=False)["policy"]
     assert single.keys() == run.keys()
     for key, value in single.items():
         if isinstance(value, torch.Tensor):
@@ -192,9 +199,9 @@ def test_videos_show_every_evaluation_episode_of_a_run(data: Path, tmp_path: Pat
 
 USER_ALGORITHM = '''
 import torch
-from t2s.lifelong.algorithms import Algorithm
+from t2s.lifelong.algorithms import Sequential
 
-class Recorder(Algorithm):
+class Recorder(Sequential):
     """Sequential fine-tuning that notes how many torch threads its own hooks ran on."""
     threads = []
 
@@ -251,8 +258,9 @@ def _assert_same_run(whole: Path, resumed: Path) -> None:
     """The same matrix, episodes and final weights as the uninterrupted run."""
     a, b = RunResults.load(whole), RunResults.load(resumed)
     assert a.matrix() == b.matrix()
-    strip = lambda r: [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
-                       for e in r.evaluations]  # noqa: E731
+    def strip(r):
+        return [(e.after_task, e.epoch, e.task, e.successes, [x["steps"] for x in e.episode_results])
+                for e in r.evaluations]
     assert strip(a) == strip(b)
     final_a, final_b = (torch.load(checkpoint_path(d, 1), weights_only=False)["policy"] for d in (whole, resumed))
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
@@ -299,7 +307,7 @@ class DiesMidRow({base}):
         super().start_task(k, features)
 
     def evaluating(self, j):
-        in_last_row = getattr(self, "learning", 1) == 1  # multitask: no start_task, one row
+        in_last_row = getattr(self, "learning", 1) == 1  # multitask: both tasks started, one row
         if in_last_row and j == {victim} and not self.marker.exists():
             self.marker.touch()
             os.kill(os.getpid(), signal.SIGKILL)

@@ -275,7 +275,7 @@ def test_state_dict_restores_selections_exactly_and_training_continues_identical
 
 
 @pytest.mark.parametrize(
-    "change", [{"n_tokens": 30}, {"num_tasks": 4}, {"d_in": 6}, {"d_out": 7}, {"normalisation": "l2_gelu"}, {"mu": 0.9}]
+    "change", [{"n_tokens": 30}, {"num_tasks": 4}, {"d_in": 6}, {"d_out": 7}, {"normalisation": "softmax"}, {"mu": 0.9}]
 )
 def test_loading_into_another_configuration_is_a_clear_error(change):
     base = dict(d_in=8, d_out=5, n_tokens=24, num_tasks=3, mu=0.5)

@@ -138,7 +138,8 @@ def test_mu_cap_shared_and_specific_counts_and_the_report_agree_with_the_selecti
     capped, layers = 0, pattention_layers(policy)
     for name, layer in layers.items():
         j, cap = layer.config.tokens_per_task, math.floor(mu * layer.config.tokens_per_task + 1e-9)
-        kind = "ffn" if name.endswith("ffn") else "head" if name == "head_map" else "attn" if "attn" in name else "input"
+        kind = ("ffn" if name.endswith("ffn") else "head" if name == "head_map"
+                else "attn" if "attn" in name else "input")
         assert j == {"ffn": c.ffn_tokens, "head": c.head_tokens, "attn": c.attn_tokens, "input": c.input_tokens}[kind]
         seen = torch.zeros(layer.config.n_tokens, dtype=torch.bool)
         for task in order:
@@ -154,7 +155,7 @@ def test_mu_cap_shared_and_specific_counts_and_the_report_agree_with_the_selecti
     if 0 < mu < 1:
         assert capped > 0, "the cap never bound; the property was not exercised"
     current = order[-1]
-    width = sum(report[current][n].specific * (l.config.d_in + l.config.d_out) for n, l in layers.items())
+    width = sum(report[current][n].specific * (layer.config.d_in + layer.config.d_out) for n, layer in layers.items())
     assert sum(p.numel() for p in policy.trainable_parameters()) == width
 
 
@@ -320,13 +321,15 @@ def test_the_mask_leaves_padded_targets_out_of_the_loss():
     mask[0, 2], mask[1, 1, 1] = False, False  # a padded step, and a chunk target past a demo's end
     garbage = batch["actions"].clone()
     garbage[~mask] = 100.0
-    assert torch.equal(policy.loss({**batch, "mask": mask}, 0), policy.loss({**batch, "mask": mask, "actions": garbage}, 0))
+    assert torch.equal(policy.loss({**batch, "mask": mask}, 0),
+                       policy.loss({**batch, "mask": mask, "actions": garbage}, 0))
     assert not torch.allclose(policy.loss(batch, 0), policy.loss({**batch, "actions": garbage}, 0))
     steps = torch.ones(2, 3, dtype=torch.bool)
     steps[0, 2] = False  # (B, T): whole steps
     garbage = batch["actions"].clone()
     garbage[0, 2] = 100.0
-    assert torch.equal(policy.loss({**batch, "mask": steps}, 0), policy.loss({**batch, "mask": steps[..., None].expand(2, 3, 2), "actions": garbage}, 0))
+    assert torch.equal(policy.loss({**batch, "mask": steps}, 0),
+                       policy.loss({**batch, "mask": steps[..., None].expand(2, 3, 2), "actions": garbage}, 0))
 
 
 # ------------------------------------------------------------------ acting

@@ -13,10 +13,11 @@ from t2s.report import write_report
 
 
 def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
-         audit: dict[str, bool] | None = None) -> Path:
+         audit: dict[str, bool] | None = None, options: dict | None = None) -> Path:
     """A finished two-task run with the given success matrix (epoch-1 evaluations too)."""
     run = RunResults("libero_goal", algo, [8, 3], ["a", "b"], {"profile": "smoke", "train": {"epochs": 2},
-                     "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2)
+                     "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2,
+                     algo_options=options or {})
     for i, row in enumerate(rates):
         run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
         run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
@@ -117,3 +118,15 @@ def test_report_sets_each_maps_capacity_beside_the_twins(tmp_path: Path):
     # laptop: q/k/v/out use 64 tokens for 128 → 128 (rank ≤ 64), the twin's Linear(128, 128) is full rank
     assert "| transformer.blocks.0.attn.q | 128 → 128 | 64 | 16,384 | 64 | Linear | 16,512 | 128 |" in text
     assert "| head_map | 128 → 56 | 512 | 94,208 | 56 | MLP(512) | 94,776 | 56 |" in text
+
+
+def test_runs_with_other_algorithm_options_are_other_rows_never_averaged(tmp_path: Path):
+    import json
+
+    runs = [_run(tmp_path, "mu09", "t2s", 0, [[0.8], [0.8, 0.9]]),
+            _run(tmp_path, "mu05", "t2s", 0, [[0.4], [0.4, 0.5]], options={"mu": 0.5})]
+    text = write_report(runs, tmp_path / "report").read_text()
+    assert "| t2s | 85.0 | 0.0 |" in text and "| t2s (mu=0.5) | 45.0 | 0.0 |" in text
+    assert "## t2s (mu=0.5) on libero_goal, seed 0" in text
+    records = json.loads((tmp_path / "report" / "report.json").read_text())["runs"]
+    assert [r["algo_options"] for r in records] == [{}, {"mu": 0.5}]

@@ -8,10 +8,10 @@ import time
 
 import numpy as np
 import pytest
-from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 
-from t2s.envs.libero_env import make_env
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 from t2s import T2SError
+from t2s.envs.libero_env import make_env
 from t2s.envs.rollout import SETTLE_ACTION, SETTLE_STEPS, EnvPool, EnvSpec, PolicyActor, eval_seed
 from t2s.envs.step_timing import StepTimer
 from t2s.envs.suites import evaluation_init_states
@@ -142,7 +142,8 @@ def test_policy_actor_acts_only_inside_its_context():
 
     policy = T2SPolicy(PolicyConfig.profile("test"), num_tasks=1)
     policy.add_task(0, torch.nn.functional.normalize(torch.randn(384), dim=0))
-    obs = {"features": np.zeros((2, policy.config.visual_dim), np.float32), "joint_states": np.zeros(7), "gripper_states": np.zeros(2)}
+    obs = {"features": np.zeros((2, policy.config.visual_dim), np.float32), "joint_states": np.zeros(7),
+           "gripper_states": np.zeros(2)}
     actor = PolicyActor(policy, 0, np.zeros(384, np.float32))
     actor.start(0, seed=0)
     with pytest.raises(T2SError, match="inside its context"):
@@ -169,7 +170,8 @@ def test_episodes_do_not_depend_on_the_number_of_workers():
         frames: dict[int, list[np.ndarray]] = {}
         with EnvPool(spec, workers) as pool, PolicyActor(policy, 0, np.zeros(384, np.float32), seed=3) as actor:
             results = pool.evaluate(actor, states, [0, 1, 2], max_steps=5, seed=0,
-                                    on_frame=lambda ep, obs: frames.setdefault(ep, []).append(obs["joint_states"]))
+                                    on_frame=lambda ep, obs, frames=frames: frames.setdefault(ep, []).append(
+                                        obs["joint_states"]))
         runs.append((results, frames))
     (one, frames_one), (two, frames_two) = runs
     assert one == two and sorted(frames_one) == [0, 1, 2]

@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_SUITE, SMALL_TASK, video_frames
 
+from conftest import SMALL_SUITE, SMALL_TASK, video_frames
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import build_features, open_features
 from t2s.lifelong.config import RunConfig, profile
+from t2s.lifelong.single_task import open_trained
 from t2s.lifelong.trainer import train_task
 from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
-from t2s.models.policy import Policy
 
 HISTORY, CHUNK = 4, 3
 
@@ -35,7 +35,8 @@ def test_windows_align_steps_with_their_chunk_targets_and_mask_past_the_end(feat
     ends = features.episode_starts + np.asarray(features.lengths) - 1
     rows = np.random.default_rng(0).choice(len(data), 40, replace=False).tolist() + [int(ends[0]), int(ends[1])]
     batch = data.gather(rows)
-    assert batch["proprio"].shape == (len(rows), HISTORY, 9) and batch["actions"].shape == (len(rows), HISTORY, CHUNK, 7)
+    assert (batch["proprio"].shape == (len(rows), HISTORY, 9)
+            and batch["actions"].shape == (len(rows), HISTORY, CHUNK, 7))
     assert torch.all(batch["task"] == 3)
     for b, row in enumerate(rows):
         start, end = data.index[row, 1], data.index[row, 2]
@@ -133,9 +134,11 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     trained = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                   "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
     assert trained.returncode == 0, trained.stderr
-    stored = json.loads((run / "run.json").read_text())
+    stored = json.loads((run / "results.json").read_text())  # a one-task lifelong run, trained, not evaluated
     assert stored["config"]["train"]["epochs"] == 1 and stored["config"]["profile"] == "smoke"
-    assert stored["versions"]["torch"] == torch.__version__ and "git_commit" in stored
+    assert stored["provenance"]["versions"]["torch"] == torch.__version__ and "git_commit" in stored["provenance"]
+    assert (stored["trained_tasks"], stored["finished_tasks"], stored["evaluations"]) == (1, 0, [])
+    assert stored["features"][0]["source_sha256"] and stored["features"][0]["key"]
     again = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                 "--out", str(run), "--profile", "smoke")
     assert again.returncode == 2 and "--overwrite" in again.stderr
@@ -154,6 +157,11 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     later = json.loads((run / "eval_states_1-1.json").read_text())
     assert later["first_state"] == 1 and json.loads((run / "eval.json").read_text()) == report  # kept
     assert later["results"] == report["results"][1:]  # init state 1 is the same episode either way
+    # t2s eval is the run's own final evaluation: completing the run rolls out the same episodes.
+    completed = cli("run", "--resume", str(run))
+    assert completed.returncode == 0, completed.stderr
+    (final,) = json.loads((run / "results.json").read_text())["evaluations"]
+    assert (final["epoch"], final["episode_results"]) == (None, report["results"])
 
 
 @pytest.mark.slow
@@ -165,8 +173,8 @@ def test_the_linear_twin_trains_and_evaluates_through_the_same_commands(cli, sma
     unknown = cli(*args, "--policy", "mlp")
     assert unknown.returncode == 2 and "unknown policy architecture" in unknown.stderr
     assert cli(*args, "--policy", "linear").returncode == 0
-    assert json.loads((run / "run.json").read_text())["architecture"] == "linear"
-    assert type(Policy.load(run / "policy.pt")) is LinearPolicy
+    assert json.loads((run / "results.json").read_text())["algo"] == "sequential"
+    assert type(open_trained(run).algo.policy) is LinearPolicy
     evaluated = cli("eval", str(run), "--episodes", "1", "--workers", "1", "--video", str(tmp_path / "videos"))
     assert evaluated.returncode == 0, evaluated.stderr
     (episode,) = json.loads((run / "eval.json").read_text())["results"]

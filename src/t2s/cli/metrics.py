@@ -32,7 +32,7 @@ def metrics(
     for column in ("task", "FWT", "NBT", "AUC"):
         table.add_column(column, justify="right")
     for row in result.per_task:
-        table.add_row(str(row.task), _pct(row.fwt), _pct(row.nbt), _pct(row.auc))
+        table.add_row(str(row.task + 1), _pct(row.fwt), _pct(row.nbt), _pct(row.auc))  # counted from 1, as every table
     table.add_row("[bold]all[/]", f"[bold]{_pct(result.fwt)}[/]", f"[bold]{_pct(result.nbt)}[/]",
                   f"[bold]{_pct(result.auc)}[/]")
     console.print(table)

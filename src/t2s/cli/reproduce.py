@@ -17,8 +17,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from t2s.cli.run import algo_options, print_summary, progress_events, task_order
-from t2s.cli.train import parse_overrides
+from t2s.cli.run import print_summary, progress_events, task_order
+from t2s.cli.settings import parse_algo_options, run_config
 
 console = Console()
 
@@ -37,8 +37,10 @@ def reproduce(
     workers: int = typer.Option(2, "--workers", "-w", help="Processes for generation."),
     data: Path = typer.Option(None, "--data", "-d", help="Demo directory (default: data/demos/<suite>; "
                               "data/demos_action_noise<STD>/<suite> with --action-noise)."),
-    out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: runs/<suite>_<algo>_<profile>_s<seed>)."),
+    out: Path = typer.Option(None, "--out", "-o", help="Run directory (default: "
+                             "runs/<suite>_<algo>_<profile>_s<seed>)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
+    option: list[str] = typer.Option(None, "--algo-option", help="Algorithm option name=value (as `t2s run`)."),
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Demos → features → lifelong run → report, for one suite and algorithm."""
@@ -46,16 +48,14 @@ def reproduce(
     from t2s.data.features import build_features, open_features
     from t2s.data.generate import DatasetSpec, GenerateRequest, generate
     from t2s.envs.suites import check_suite
-    from t2s.lifelong.config import profile as get_profile
-    from t2s.lifelong.results import RESULTS_FILE
-    from t2s.lifelong.runner import RunRequest, resume_run, start_run
+    from t2s.lifelong.runner import LifelongRun, RunRequest
     from t2s.report import write_report
 
     check_suite(suite)
     order = task_order(suite, tasks, "default", 0)
     data = data or Path("data/demos" + (f"_action_noise{action_noise:g}" if action_noise else "")) / suite
     out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
-    config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
+    config = run_config(profile, seed, overrides)
     stages = _Stages()
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
         spec = DatasetSpec(image_size=image_size, seed=data_seed, action_noise=action_noise)
@@ -63,12 +63,8 @@ def reproduce(
     with stages("2/4 features"):
         print_table([open_features(p) for p, _ in build_features(data)], "")
     with stages(f"3/4 {algo} run in {out}"):
-        if (out / RESULTS_FILE).exists():
-            results = resume_run(out, progress_events(), video, expected=config)
-        else:
-            request = RunRequest(suite, algo, order, data, out, config, algo_options(algo, None, None, None, False),
-                                 video=video)
-            results = start_run(request, progress_events())
+        request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
+        results = LifelongRun.start_or_continue(request, progress_events()).run()
         print_summary(results, out)
     with stages("4/4 report"):
         path = write_report([out], out / "report")

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
-from t2s.cli.train import parse_overrides
+from t2s.cli.settings import parse_algo_options, run_config
 
 console = Console()
 
@@ -30,7 +30,8 @@ def task_order(suite: str, tasks: str | None, order: str, order_seed: int) -> li
 
 def run(
     suite: str = typer.Option(None, "--suite", "-s", help="libero_object, libero_goal, libero_spatial."),
-    algo: str = typer.Option("t2s", "--algo", "-a", help="t2s, sequential, er, ewc, packnet, multitask (or package.module:Class)."),
+    algo: str = typer.Option("t2s", "--algo", "-a", help="t2s, sequential, er, ewc, packnet, multitask "
+                             "(or package.module:Class)."),
     tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids, e.g. 0-4 (default: all)."),
     order: str = typer.Option("default", "--order", help="default or shuffle."),
     order_seed: int = typer.Option(0, "--order-seed", help="Seed of --order shuffle."),
@@ -39,56 +40,27 @@ def run(
     data: Path = typer.Option(None, "--data", "-d", help="Demo directory with features (default: data/demos/<suite>)."),
     out: Path = typer.Option(None, "--out", "-o", help="Run directory to create."),
     resume: Path = typer.Option(None, "--resume", help="Continue this run directory from its last finished task."),
-    mu: float = typer.Option(None, "--mu", help="T2S: cap on the share of shared tokens."),
-    guidance: str = typer.Option(None, "--guidance", help="T2S: language or task-id token selection."),
-    naive_tokens: bool = typer.Option(False, "--naive-tokens", help="T2S: fresh tokens per task, none shared."),
-    option: list[str] = typer.Option(None, "--algo-option", help="Algorithm option name=value (e.g. lam=1e4)."),
+    option: list[str] = typer.Option(
+        None, "--algo-option", help="Algorithm option name=value, e.g. ewc: lam=1e4; t2s: mu=0.9, "
+        "guidance=task_id, naive_tokens=true (see the algorithm's option_defaults)."),
     overrides: list[str] = typer.Option(None, "--set", help="Override a setting: section.field=value."),
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Learn the tasks one after another; evaluate, checkpoint and record everything."""
-    from t2s.lifelong.runner import RunRequest, resume_run, start_run
+    from t2s.lifelong.runner import LifelongRun, RunRequest
 
     events = progress_events()
     if resume is not None:
-        results = resume_run(resume, events, video)
+        run = LifelongRun.open(resume, events, video)
         out = resume
     else:
         if suite is None or out is None:
             raise T2SError("give --suite and --out for a new run (or --resume RUN to continue one)")
         req = RunRequest(suite=suite, algo=algo, task_ids=task_order(suite, tasks, order, order_seed),
-                         data=data or Path("data/demos") / suite, out=out,
-                         config=_config(profile, seed, overrides), algo_options=algo_options(algo, option, mu,
-                                                                                          guidance, naive_tokens),
-                         video=video)
-        results = start_run(req, events)
-    print_summary(results, out)
-
-
-def _config(profile: str, seed: int, overrides: list[str] | None):
-    from t2s.lifelong.config import profile as get_profile
-
-    return get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
-
-
-def algo_options(algo: str, items: list[str] | None, mu, guidance, naive_tokens) -> dict:
-    import json
-
-    options = {}
-    for item in items or []:
-        name, sep, raw = item.partition("=")
-        if not sep:
-            raise T2SError(f"--algo-option {item!r}: write name=value")
-        try:
-            options[name] = json.loads(raw)
-        except json.JSONDecodeError:
-            options[name] = raw
-    t2s_flags = {"mu": mu, "guidance": guidance.replace("-", "_") if guidance else None,
-                 "naive_tokens": naive_tokens or None}
-    given = {k: v for k, v in t2s_flags.items() if v is not None}
-    if given and algo != "t2s":
-        raise T2SError(f"--mu, --guidance and --naive-tokens are T2S options; --algo is {algo}")
-    return {**options, **given}
+                         data=data or Path("data/demos") / suite, out=out, config=run_config(profile, seed, overrides),
+                         algo_options=parse_algo_options(option), video=video)
+        run = LifelongRun.start(req, events)
+    print_summary(run.run(), out)
 
 
 def progress_events():
@@ -110,7 +82,8 @@ def progress_events():
 
     def evaluated(e) -> None:
         when = f"epoch {e.epoch}" if e.epoch is not None else "after the task"
-        how = f"in {e.seconds:.0f} s" if e.reused_from is None else f"copied from {_source(e.reused_from)} (identical policy)"
+        how = (f"in {e.seconds:.0f} s" if e.reused_from is None
+               else f"copied from {_source(e.reused_from)} (identical policy)")
         tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} {how}")
 
     def warned(message: str) -> None:

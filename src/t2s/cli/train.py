@@ -7,28 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from t2s import T2SError
-
 console = Console()
-
-
-def parse_overrides(items: list[str]) -> dict[str, dict]:
-    """``section.field=value`` strings (e.g. ``train.epochs=5``) as ``with_overrides`` arguments."""
-    import json
-
-    sections: dict[str, dict] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        section, dot, name = key.partition(".")
-        if not sep or not dot or section not in ("policy", "train", "eval"):
-            raise T2SError(f"--set {item!r}: write section.field=value with section policy, train or eval "
-                           "(e.g. --set train.epochs=5)")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw  # plain strings need no quotes: --set policy.head=mse
-        sections.setdefault(section, {})[name] = value
-    return sections
 
 
 def train(
@@ -45,29 +24,30 @@ def train(
     """Train one task's policy by behaviour cloning on cached features."""
     from tqdm import tqdm
 
+    from t2s.cli.settings import run_config
     from t2s.envs.suites import check_suite
-    from t2s.lifelong.config import profile as get_profile
     from t2s.lifelong.single_task import train_single
 
     check_suite(suite)
-    config = get_profile(profile, seed).with_overrides(**parse_overrides(overrides))
+    config = run_config(profile, seed, overrides)
     bar = tqdm(total=config.train.epochs, desc=f"{suite} task {task}", unit="epoch")
 
     def progress(stats) -> None:
         bar.set_postfix(loss=f"{stats.loss:.3f}")
         bar.update(1)
 
-    run = train_single(suite, task, data, out, config, overwrite, progress, architecture)
+    trained = train_single(suite, task, data, out, config, overwrite, progress, architecture)
     bar.close()
+    (epochs,) = trained.results.train
     console.print(
-        f"trained {run['demos']} demos ({run['windows']} windows) for {config.train.epochs} epochs in "
-        f"{run['train_seconds']:.0f} s; final loss {run['train'][-1]['loss']:.3f}; policy in {out}. "
-        f"Next: t2s eval {out}"
+        f"trained {len(trained.features[0].lengths)} demos ({sum(e['samples'] for e in epochs) // len(epochs)} "
+        f"windows) for {len(epochs)} epochs in {sum(e['seconds'] for e in epochs):.0f} s; final loss "
+        f"{epochs[-1]['loss']:.3f}; a one-task run in {out}. Next: t2s eval {out}"
     )
 
 
 def evaluate(
-    run: Path = typer.Argument(..., help="A run directory made by `t2s train`."),
+    run: Path = typer.Argument(..., help="A one-task run directory made by `t2s train`."),
     episodes: int = typer.Option(None, "--episodes", "-n", help="Evaluation episodes (default: the profile's)."),
     workers: int = typer.Option(None, "--workers", "-w", help="Env processes (default: the profile's)."),
     seed: int = typer.Option(None, "--seed", help="Evaluation seed (default: the run's)."),
@@ -81,12 +61,11 @@ def evaluate(
     """Roll the run's policy from the suite's evaluation init states and report the success rate."""
     from tqdm import tqdm
 
-    from t2s.data.hdf5 import check_same_render_profile
-    from t2s.lifelong.single_task import evaluate_single, read_run
+    from t2s.envs.render_profiles import check_same_render_profile
+    from t2s.lifelong.single_task import evaluate_single, open_trained
 
-    stored = read_run(run)
     if render_profile is not None:
-        check_same_render_profile(stored["render_profile"], render_profile)
+        check_same_render_profile(open_trained(run).features[0].render_profile, render_profile)
     bar = tqdm(total=episodes, desc="evaluation", unit="episode")
     wins = []
 

@@ -1,5 +1,5 @@
 """Demonstration datasets in LIBERO's HDF5 layout: generation, loading, validation."""
 
-from t2s.data.hdf5 import Demo, DemoFile, FileMeta, check_same_render_profile, find_demo_files
+from t2s.data.hdf5 import Demo, DemoFile, FileMeta, find_demo_files
 
-__all__ = ["Demo", "DemoFile", "FileMeta", "check_same_render_profile", "find_demo_files"]
+__all__ = ["Demo", "DemoFile", "FileMeta", "find_demo_files"]

@@ -52,7 +52,8 @@ class WindowDataset:
     def __len__(self) -> int:
         return len(self.index)
 
-    def batches(self, batch_size: int, rng: np.random.Generator, drop_last: bool = False) -> Iterator[dict[str, Tensor]]:
+    def batches(self, batch_size: int, rng: np.random.Generator,
+                drop_last: bool = False) -> Iterator[dict[str, Tensor]]:
         """One epoch: every window once, in an order drawn from ``rng``."""
         order = rng.permutation(len(self))
         stop = len(order) - (len(order) % batch_size if drop_last else 0)

@@ -40,7 +40,7 @@ import numpy as np
 import t2s
 from t2s import T2SError
 from t2s.data.hdf5 import DemoFile, FileMeta, find_demo_files
-from t2s.files import atomic_path, file_sha256, write_text
+from t2s.files import atomic_path, directory_lock, file_sha256, write_text
 
 CACHE_FORMAT = "t2s-features/1"
 CAMERAS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
@@ -120,7 +120,7 @@ def cache_key(file_hash: str, vision_identity: str, language_identity: str) -> s
     return sha256(text.encode()).hexdigest()[:16]
 
 
-def task_instruction(meta: FileMeta, path: Path) -> tuple[str, str | None, int | None]:
+def task_instruction(meta: FileMeta, path: Path) -> tuple[str, str, int]:
     """(instruction to embed, suite, task id) for a demo file: the benchmark's wording if known."""
     from t2s.envs.suites import PAPER_SUITES, get_task, list_tasks
 
@@ -132,7 +132,9 @@ def task_instruction(meta: FileMeta, path: Path) -> tuple[str, str | None, int |
         for task in list_tasks(candidate):
             if task.name == name:
                 return task.language, candidate, task.task_id
-    return meta.language, None, None
+    raise T2SError(f"{path}: cannot tell which LIBERO task this file holds: it has no t2s_suite/t2s_task_id "
+                   f"attributes and its name matches no task of {', '.join(PAPER_SUITES)}; give it LIBERO's "
+                   "file name, <task name>_demo.hdf5 (`t2s tasks` lists the names)")
 
 
 # -- building ---------------------------------------------------------------------------
@@ -149,19 +151,21 @@ def build_features(
     starts and returns a callable advanced by one per demo (e.g. a tqdm bar's update).
     """
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(data)
+    files = find_demo_files(data)
     vision, language = None, None
     done = []
-    for file in find_demo_files(data):
-        with DemoFile(file) as demos:
-            if vision is None or vision.image_size != demos.image_size[0]:
-                vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
-            target = cache_path(cache_dir, file, vision.identity, language.identity)
-            if target.is_dir():
-                done.append((target, False))
-                continue
-            tick = progress(file.name, len(demos)) if progress else (lambda n=1: None)
-            _build_one(demos, target, vision, language, encoders.batch_size, tick)
-            done.append((target, True))
+    with directory_lock(cache_dir, "t2s features build"):
+        for file in files:
+            with DemoFile(file) as demos:
+                if vision is None or vision.image_size != demos.image_size[0]:
+                    vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
+                target = cache_path(cache_dir, file, vision.identity, language.identity)
+                if target.is_dir():
+                    done.append((target, False))
+                    continue
+                tick = progress(file.name, len(demos)) if progress else (lambda n=1: None)
+                _build_one(demos, target, vision, language, encoders.batch_size, tick)
+                done.append((target, True))
     return done
 
 

@@ -114,17 +114,6 @@ class FileMeta:
         return str(self.extras.get("t2s_render_profile", "upstream"))
 
 
-def check_same_render_profile(dataset_profile: str, eval_profile: str) -> None:
-    """Refuse to evaluate (or train) with visuals other than those of the demonstrations."""
-    if dataset_profile != eval_profile:
-        raise T2SError(
-            f"the demonstrations were rendered with render profile {dataset_profile!r} but "
-            f"evaluation uses {eval_profile!r}; a policy must see the same visuals in both. "
-            f"Evaluate with --render-profile {dataset_profile}, or generate demos with "
-            f"--render-profile {eval_profile}"
-        )
-
-
 # -- writing ----------------------------------------------------------------------------
 def write_demo_file(path: Path, meta: FileMeta, demos: Sequence[Demo]) -> None:
     """Write a complete file (callers make it atomic, see ``t2s.files``)."""
@@ -239,7 +228,7 @@ class DemoFile:
     def close(self) -> None:
         self._file.close()
 
-    def __enter__(self) -> "DemoFile":
+    def __enter__(self) -> DemoFile:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -291,7 +280,7 @@ class DemoFile:
 
     def _demo_names(self) -> list[str]:
         data = self._file["data"]
-        names = [k for k in data.keys() if _DEMO_NAME.match(k)]
+        names = [k for k in data if _DEMO_NAME.match(k)]
         if not names:
             raise self._error("data", "holds no demo_<i> groups")
         return sorted(names, key=lambda n: int(_DEMO_NAME.match(n).group(1)))
@@ -326,7 +315,8 @@ class DemoFile:
             raise self._error(where, f"has shape {shape}, expected ({length}, {_fmt(step)}) (num_samples = {length})")
         reference = self._reference_shape(key, shape)
         if any(s is not None and s != d for s, d in zip(step, shape[1:])) or shape[1:] != reference:
-            raise self._error(where, f"has shape {shape}, expected ({length}, {_fmt(step)}) as in the other demos {reference}")
+            raise self._error(where, f"has shape {shape}, expected ({length}, {_fmt(step)}) "
+                              f"as in the other demos {reference}")
         if key.split("/")[-1] in IMAGE_KEYS and group[key].dtype != np.uint8:
             raise self._error(where, f"has dtype {group[key].dtype}, images must be uint8")
 
@@ -338,9 +328,11 @@ class DemoFile:
     def _check_totals(self) -> None:
         attrs = self._file["data"].attrs
         if int(attrs["num_demos"]) != len(self.demo_names):
-            raise self._error("data.attrs['num_demos']", f"is {int(attrs['num_demos'])} but the file holds {len(self.demo_names)} demos")
+            raise self._error("data.attrs['num_demos']",
+                              f"is {int(attrs['num_demos'])} but the file holds {len(self.demo_names)} demos")
         if int(attrs["total"]) != sum(self.lengths):
-            raise self._error("data.attrs['total']", f"is {int(attrs['total'])} but the demos have {sum(self.lengths)} steps")
+            raise self._error("data.attrs['total']",
+                              f"is {int(attrs['total'])} but the demos have {sum(self.lengths)} steps")
 
 
 def _open_hdf5(path: Path) -> h5py.File:

@@ -24,6 +24,7 @@ from t2s.envs.suites import TaskSpec, evaluation_init_states, get_task
 IMAGE_CONVENTION = "opencv"  # upright; recorded in every dataset as macros_image_convention
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 CONTROL_FREQ = 20
+CONTROLLER = "OSC_POSE"
 
 
 @dataclass(frozen=True)
@@ -75,26 +76,47 @@ class LiberoEnv:
         self.task = task
         self.config = config
         self.seed = seed
-        kwargs = dict(
+        #: What LIBERO's ControlEnv is built with, every argument spelled out (``serialize``).
+        self.control_kwargs = dict(
             bddl_file_name=task.bddl_file,
-            use_camera_obs=config.cameras,
-            has_renderer=False,
-            has_offscreen_renderer=config.cameras,
-            camera_heights=config.image_size,
-            camera_widths=config.image_size,
-            control_freq=CONTROL_FREQ,
-            hard_reset=False,
+            robots=["Panda"],
+            controller=CONTROLLER,
             initialization_noise=(
                 {"magnitude": config.robot_init_noise, "type": "gaussian"} if config.robot_init_noise > 0 else None
             ),
+            use_camera_obs=config.cameras,
+            has_renderer=False,
+            has_offscreen_renderer=config.cameras,
+            camera_names=list(CAMERA_NAMES),
+            camera_heights=config.image_size,
+            camera_widths=config.image_size,
+            camera_depths=False,
+            control_freq=CONTROL_FREQ,
+            hard_reset=False,
         )
         np.random.seed(seed)
         with contextlib.redirect_stdout(io.StringIO()):
-            self._wrapper = ControlEnv(**kwargs)
+            self._wrapper = ControlEnv(**self.control_kwargs)
         apply_render_profile(self._wrapper.env, config.render_profile)
         # robosuite shows its site markers (e.g. the green grip site) until the first
         # reset; hide them now so a set_state right after creation renders like any other.
         self.raw.visualize(vis_settings={vis: False for vis in self.raw._visualizations})
+
+    def serialize(self) -> dict:
+        """The ``env_args`` a LIBERO demo file stores: what rebuilds this env's simulation.
+
+        ``env_kwargs`` are the arguments LIBERO's problem class receives (its scripts
+        rebuild an env from a file with ``TASK_MAPPING[problem_name](**env_kwargs)``):
+        ControlEnv's, with the controller's name expanded to its config as ControlEnv does.
+        The render profile and the fixture placement at reset are t2s's own and are not
+        arguments (a file records its profile in ``t2s_render_profile``).
+        """
+        import robosuite
+
+        env_kwargs = {k: v for k, v in self.control_kwargs.items() if k != "controller"}
+        env_kwargs["controller_configs"] = robosuite.load_controller_config(default_controller=CONTROLLER)
+        return {"type": 1, "env_name": type(self.raw).__name__, "problem_name": self._wrapper.problem_name,
+                "bddl_file": self.task.bddl_file, "env_kwargs": env_kwargs}
 
     # -- properties -----------------------------------------------------------------
     @property
@@ -197,7 +219,7 @@ class LiberoEnv:
         self.make_gl_current()
         self._wrapper.close()
 
-    def __enter__(self) -> "LiberoEnv":
+    def __enter__(self) -> LiberoEnv:
         return self
 
     def __exit__(self, *exc) -> None:

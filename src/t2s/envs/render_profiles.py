@@ -132,7 +132,7 @@ class MeshData:
     normal_capacity: int  # how many normals the model has room for
 
     @classmethod
-    def read(cls, model, mesh: int) -> "MeshData":
+    def read(cls, model, mesh: int) -> MeshData:
         va, vn = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
         fa, fn = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
         ta, tn = model.mesh_texcoordadr[mesh], model.mesh_texcoordnum[mesh]
@@ -167,7 +167,7 @@ class Simplified:
         save_npz(path, face=self.face, facetexcoord=self.facetexcoord, normal=self.normal)
 
     @classmethod
-    def load(cls, path: Path) -> "Simplified | None":
+    def load(cls, path: Path) -> Simplified | None:
         try:
             with np.load(path) as z:
                 return cls(z["face"], z["facetexcoord"], z["normal"])
@@ -179,7 +179,7 @@ class Simplified:
         return (
             self.face.ndim == 2 and self.face.shape[1] == 3 and self.facetexcoord.shape == self.face.shape
             and self.normal.shape == (3 * len(self.face), 3)
-            and 0 <= self.face.min() and self.face.max() < len(mesh.vert)
+            and self.face.min() >= 0 and self.face.max() < len(mesh.vert)
         )
 
 
@@ -346,3 +346,14 @@ def apply_render_profile(raw_env, profile: str) -> None:
         model.vis.quality.offsamples = FAST_OFFSCREEN_SAMPLES
         _configure_renderer(raw_env)
     raw_env._t2s_render_profile = profile
+
+
+def check_same_render_profile(dataset_profile: str, eval_profile: str) -> None:
+    """Refuse to evaluate (or train) with visuals other than those of the demonstrations."""
+    if dataset_profile != eval_profile:
+        raise T2SError(
+            f"the demonstrations were rendered with render profile {dataset_profile!r} but "
+            f"evaluation uses {eval_profile!r}; a policy must see the same visuals in both. "
+            f"Evaluate with --render-profile {dataset_profile}, or generate demos with "
+            f"--render-profile {eval_profile}"
+        )

@@ -378,7 +378,8 @@ class PolicyActor:
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
         if self._session is None:
-            raise T2SError("PolicyActor acts inside its context: `with PolicyActor(...) as actor: pool.evaluate(actor, ...)`")
+            raise T2SError("PolicyActor acts inside its context: "
+                           "`with PolicyActor(...) as actor: pool.evaluate(actor, ...)`")
         if "features" not in obs[0]:
             raise T2SError("PolicyActor acts on encoded features: build the EnvPool with EnvSpec(vision=...)")
         histories = [self.histories[s] for s in slots]

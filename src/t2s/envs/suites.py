@@ -6,7 +6,7 @@ import contextlib
 import io
 import os
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -34,7 +34,7 @@ class TaskSpec:
             return f.read()
 
 
-@lru_cache(maxsize=None)
+@cache
 def _benchmark(suite: str):
     # The package prints an "[info]" line per benchmark instance; keep our output clean.
     from libero.libero import benchmark

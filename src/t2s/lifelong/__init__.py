@@ -1,1 +1,1 @@
-"""Lifelong learning: configs, the per-task trainer, single-task runs (and the protocol runner)."""
+"""Lifelong learning: configs, the trainer, the run object and its evaluator, algorithms, results, metrics."""

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 from t2s import T2SError
+from t2s.dataclass_checks import check_choices
 from t2s.models.policy import PolicyConfig
 
 
@@ -33,7 +34,6 @@ class TrainConfig:
 
 
 Selection = Literal["last", "libero"]
-SELECTIONS = ("last", "libero")
 
 
 @dataclass(frozen=True)
@@ -63,8 +63,7 @@ class EvalConfig:
     reuse_identical: bool = True
 
     def __post_init__(self) -> None:
-        if self.select not in SELECTIONS:
-            raise T2SError(f"EvalConfig.select must be one of {SELECTIONS}, got {self.select!r}")
+        check_choices(self)
 
 
 @dataclass(frozen=True)
@@ -122,7 +121,8 @@ def profile(name: str, seed: int = 0) -> RunConfig:
     if name not in PROFILES:
         raise T2SError(f"unknown profile {name!r}; choose one of: {', '.join(PROFILES)}")
     policy, train, evaluation = PROFILES[name]
-    return RunConfig(profile=name, policy=PolicyConfig.profile(policy), train=TrainConfig(**train),
+    # The run seed also draws the initial weights: runs over seeds vary their initialisation.
+    return RunConfig(profile=name, policy=PolicyConfig.profile(policy, seed=seed), train=TrainConfig(**train),
                      eval=EvalConfig(**evaluation), seed=seed)
 
 

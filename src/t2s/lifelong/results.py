@@ -37,7 +37,7 @@ class Evaluation:
     successes: int
     episode_results: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
-    #: What the outcome depends on (``Evaluator.identity``); "" in runs of t2s before it.
+    #: What the outcome depends on (``LifelongRun.identity``); "" in runs of t2s before it.
     fingerprint: str = ""
     #: {"after_task": i, "epoch": e} of the evaluation this one copies (same fingerprint).
     reused_from: dict[str, int | None] | None = None
@@ -57,6 +57,8 @@ class RunResults:
     seed: int
     provenance: dict[str, Any]
     data: str = ""
+    #: per task: its feature cache (path, key) and the demo file's sha256 it was built from
+    features: list[dict[str, str]] = field(default_factory=list)
     algo_options: dict[str, Any] = field(default_factory=dict)
     finished_tasks: int = 0  # tasks whose row of the success matrix is complete
     trained_tasks: int = 0  # tasks trained and checkpointed (finished_tasks, or one more mid-row)
@@ -67,6 +69,12 @@ class RunResults:
     #: Trained on all tasks at once (multitask, or a user's joint algorithm): one row, no
     #: transfer metrics. Stored, so reading a run never needs the algorithm's code.
     joint: bool = False
+
+    @property
+    def label(self) -> str:
+        """The algorithm as a table names it: with its options, so runs of a sweep stay apart."""
+        options = ", ".join(f"{k}={v}" for k, v in sorted(self.algo_options.items()))
+        return f"{self.algo} ({options})" if options else self.algo
 
     # -- reading the matrix ------------------------------------------------------------
     def matrix(self) -> list[list[float | None]]:
@@ -144,10 +152,6 @@ class RunResults:
         if data.get("format") != FORMAT:
             raise T2SError(f"{path} is not a t2s run's results file (format {FORMAT})")
         data.pop("format")
-        if "joint" not in data:  # written before t2s stored it: read it as t2s did then, from the registry
-            from t2s.lifelong.algorithms import ALGORITHMS
-
-            data["joint"] = getattr(ALGORITHMS.get(data.get("algo")), "joint", False)
         try:
             data["evaluations"] = [Evaluation(**e) for e in data["evaluations"]]
             return cls(**data)

@@ -1,9 +1,12 @@
-"""The lifelong protocol (LIBERO's): tasks in order, each trained, evaluated, checkpointed.
+"""A lifelong run (LIBERO's protocol): tasks in order, each trained, evaluated, checkpointed.
 
-For task k of M: the algorithm's set-up → ``epochs`` epochs on the task's cached features,
-evaluating the current task after epoch 1, every ``eval.every`` epochs and after the last
+``LifelongRun`` owns one run directory — its algorithm, results, features and config — and
+follows the algorithm's plan (``Algorithm.plan``: task by task, or multitask's one stage).
+For a stage that trains task k: the algorithm's set-up → ``epochs`` epochs on the task's
+cached features, evaluating it after epoch 1, every ``eval.every`` epochs and after the last
 (``eval.select="libero"``: also at epoch 0, and reload the best of these) → the algorithm's
-wrap-up → checkpoint → evaluate every task seen so far (row k of the success matrix).
+wrap-up → checkpoint → evaluate the stage's row (every task seen so far). The rollouts go
+through an ``Evaluator`` (``t2s.lifelong.evaluation``): the simulator's by default.
 
 An evaluation that would repeat an earlier one exactly — the same policy fingerprint for the
 task (a T2S task after later tasks were learnt; a task's final evaluation, which repeats its
@@ -23,27 +26,29 @@ how many draws came before, so a resumed run repeats the uninterrupted one.
 from __future__ import annotations
 
 import hashlib
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
-from t2s.data.features import TaskFeatures
-from t2s.files import atomic_path
-from t2s.lifelong.algorithms import Algorithm, algorithm_class
+from t2s.data.features import TaskFeatures, load_features
+from t2s.files import atomic_path, directory_lock
+from t2s.lifelong.algorithms import Stage, algorithm_class
 from t2s.lifelong.config import RunConfig
+from t2s.lifelong.evaluation import EvalJob, Evaluator, RolloutEvaluator
 from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
-from t2s.lifelong.single_task import find_task_features
 from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
 from t2s.seeding import derived_seed, task_batch_rng, task_torch_seed
 from t2s.threads import torch_threads
+
+if TYPE_CHECKING:
+    from t2s.envs.rollout import EpisodeResult
 
 CHECKPOINTS = "checkpoints"
 VIDEOS = "videos"
@@ -64,7 +69,7 @@ class RunRequest:
 
 @dataclass
 class Events:
-    """What the runner reports while it works (the CLI draws progress from these)."""
+    """What a run reports while it works (the CLI draws progress from these)."""
 
     task_started: Callable[[int, int, str], None] = lambda k, m, instruction: None
     epoch_done: Callable[[int, EpochStats], None] = lambda k, stats: None
@@ -83,41 +88,13 @@ def checkpoint_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.pt"
 
 
-def start_run(req: RunRequest, events: Events = Events()) -> RunResults:
-    """A new run in ``req.out``; refuses a directory that already holds one."""
-    if (Path(req.out) / RESULTS_FILE).exists():
-        raise T2SError(f"{req.out} already holds a run; continue it with `t2s run --resume {req.out}` "
-                       "or choose another --out")
-    algo = algorithm_class(req.algo)
-    algo(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
-    features = _task_features(req.suite, req.task_ids, req.data, req.config)
-    results = RunResults(
-        suite=req.suite, algo=req.algo, task_ids=list(req.task_ids),
-        instructions=[features[k].instruction for k in range(len(req.task_ids))],
-        config=req.config.to_dict(), seed=req.config.seed, provenance=provenance(),
-        data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options), joint=algo.joint,
-    )
-    return _continue(Path(req.out), results, features, events, req.video)
-
-
-def resume_run(out: Path, events: Events = Events(), video: bool = False,
-               expected: RunConfig | None = None) -> RunResults:
-    """Continue the run in ``out`` from its last finished task.
-
-    ``expected``: the config the caller would start this run with; a run begun with other
-    settings is refused rather than silently continued with its own.
-    """
-    results = RunResults.load(out)
-    config = RunConfig.from_dict(results.config)
-    changed = expected.differences(config) if expected is not None else []
-    if changed:
-        raise T2SError(f"{out} holds a run started with other settings ({'; '.join(changed)}, requested → stored); "
-                       f"continue it as it is with `t2s run --resume {out}`, or give another --out")
-    # The code that runs the rest may not be the code that began it: keep each resume's commit.
-    results.provenance.setdefault("resumed", []).append(
-        {"at_task": results.finished_tasks, "git_commit": provenance()["git_commit"]})
-    features = _task_features(results.suite, results.task_ids, Path(results.data), config)
-    return _continue(Path(out), results, features, events, video)
+def find_task_features(data: Path, suite: str, task_id: int, vision_form: str) -> TaskFeatures:
+    """The cached features of (suite, task) among the demo files under ``data``."""
+    found = [f for f in load_features(data, vision_form=vision_form) if (f.suite, f.task_id) == (suite, task_id)]
+    if not found:
+        raise T2SError(f"{data} holds no demos of {suite} task {task_id}; generate them with "
+                       f"`t2s demos generate --suite {suite} --tasks {task_id} --out {data}`")
+    return found[0]
 
 
 def step_cap_warnings(features: dict[int, TaskFeatures], max_steps: int) -> list[str]:
@@ -126,6 +103,268 @@ def step_cap_warnings(features: dict[int, TaskFeatures], max_steps: int) -> list
             f"(mean {np.mean(f.lengths):.0f}), more than eval.max_steps={max_steps}, so its evaluations can "
             f"fail for want of time; LIBERO caps at 600 (--set eval.max_steps=600)"
             for k, f in features.items() if max(f.lengths) > max_steps]
+
+
+class LifelongRun:
+    """One run directory at work: its algorithm, results, features, config and evaluator.
+
+    Make one with :meth:`start` (a new directory) or :meth:`open` (an existing one), then
+    :meth:`run` it to the end; ``t2s train`` calls :meth:`train_first_stage` instead, and
+    ``t2s eval`` :meth:`roll_out`.
+    """
+
+    def __init__(self, out: Path, results: RunResults, features: dict[int, TaskFeatures],
+                 events: Events | None = None, evaluator: Evaluator | None = None, video: bool = False) -> None:
+        self.out, self.results, self.features = Path(out), results, features
+        self.events = events or Events()
+        self.config = RunConfig.from_dict(results.config)
+        self.algo = algorithm_class(results.algo)(self.config, len(results.task_ids), **results.algo_options)
+        self.algo.features = features
+        self.plan: list[Stage] = self.algo.plan(len(results.task_ids))
+        self.evaluator = evaluator or RolloutEvaluator(results.suite, features, self.config,
+                                                       self.out / VIDEOS if video else None)
+        self._resumed = False
+
+    # -- making one ----------------------------------------------------------------------
+    @classmethod
+    def start(cls, req: RunRequest, events: Events | None = None, evaluator: Evaluator | None = None) -> LifelongRun:
+        """A new run in ``req.out``; refuses a directory that already holds one."""
+        if (Path(req.out) / RESULTS_FILE).exists():
+            raise T2SError(f"{req.out} already holds a run; continue it with `t2s run --resume {req.out}` "
+                           "or choose another --out")
+        algo = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
+        features = _task_features(req.suite, req.task_ids, req.data, req.config)
+        results = RunResults(
+            suite=req.suite, algo=req.algo, task_ids=list(req.task_ids),
+            instructions=[features[k].instruction for k in range(len(req.task_ids))],
+            config=algo.config.to_dict(), seed=req.config.seed, provenance=provenance(),
+            data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options),
+            features=[{"path": str(Path(f.path).resolve()), "key": f.meta["key"],
+                       "source_sha256": f.meta["source_sha256"]}
+                      for f in features.values()],
+            joint=any(len(stage.trains) > 1 for stage in algo.plan(len(req.task_ids))),
+        )
+        return cls(req.out, results, features, events, evaluator, req.video)
+
+    @classmethod
+    def open(cls, out: Path, events: Events | None = None, video: bool = False, evaluator: Evaluator | None = None,
+             expected: RunRequest | None = None) -> LifelongRun:
+        """The run in ``out``, to continue from where it stopped.
+
+        ``expected``: what the caller would start this run with; a run begun with other
+        settings is refused rather than silently continued with its own.
+        """
+        results = RunResults.load(out)
+        if expected is not None:
+            changed = _request_differences(expected, results)
+            if changed:
+                raise T2SError(f"{out} holds a run started with other settings ({'; '.join(changed)}, "
+                               f"requested → stored); continue it as it is with `t2s run --resume {out}`, "
+                               "or give another --out")
+        config = RunConfig.from_dict(results.config)
+        features = _task_features(results.suite, results.task_ids, Path(results.data), config)
+        run = cls(out, results, features, events, evaluator, video)
+        run._resumed = True
+        return run
+
+    @classmethod
+    def start_or_continue(cls, req: RunRequest, events: Events | None = None) -> LifelongRun:
+        """``req``'s run: continued if ``req.out`` holds it already (refused if with other settings)."""
+        if (Path(req.out) / RESULTS_FILE).exists():
+            return cls.open(req.out, events, req.video, expected=req)
+        return cls.start(req, events)
+
+    # -- running it ----------------------------------------------------------------------
+    def run(self) -> RunResults:
+        """Every stage of the plan not finished yet: trained (unless it was), then its row evaluated."""
+        # The algorithms' own hooks (EWC's Fisher, PackNet's pruning, a user's) run torch outside
+        # the trainer too: pin the whole run, not only the training loop.
+        try:
+            with directory_lock(self.out, "t2s run"), torch_threads(self.config.train.threads):
+                self._prepare()
+                for s, stage in enumerate(self.plan):
+                    if stage.row < self.results.finished_tasks:
+                        continue
+                    if stage.row < self.results.trained_tasks:
+                        self.events.task_started(s, len(self.plan), f"{self._describe(stage)} {RESUMED_ROW}")
+                    else:
+                        self.events.task_started(s, len(self.plan), self._describe(stage))
+                        self._train(s, stage, evaluate=True)
+                    self._evaluate_row(stage)
+        finally:
+            self.evaluator.close()
+        return self.results
+
+    def train_first_stage(self) -> RunResults:
+        """Train the plan's first stage and checkpoint it, evaluating nothing (``t2s train``).
+
+        The weights are those of the full run (evaluations draw from no training stream);
+        ``t2s run --resume`` on the directory then evaluates its row.
+        """
+        with directory_lock(self.out, "t2s train"), torch_threads(self.config.train.threads):
+            self._prepare()
+            if not self.results.trained_tasks:
+                self._train(0, self.plan[0], evaluate=False)
+        return self.results
+
+    def roll_out(self, task: int, first_state: int = 0, episodes: int | None = None,
+                 seed: int | None = None) -> tuple[list[EpisodeResult], float]:
+        """The trained policy (after the last trained stage) evaluated on ``task`` from init
+        states first_state.. with the seeds the run's own final evaluation of it uses (``seed``:
+        another run seed in their place). For ``t2s eval``: stores nothing, and its videos go
+        straight into the evaluator's folder."""
+        self._load_trained()
+        job = replace(self._job(self.results.trained_tasks - 1, None, task, first_state, episodes, seed), label="")
+        try:
+            with self.algo.evaluating(task):
+                return self.evaluator.evaluate(self.algo.policy, job)
+        finally:
+            self.evaluator.close()
+
+    # -- the protocol --------------------------------------------------------------------
+    def _prepare(self) -> None:
+        """Resolve what the stored results lack, record this invocation, load the last checkpoint."""
+        results = self.results
+        results.config = self.config.to_dict()  # settings added since the run began, at their defaults
+        if self._resumed:  # the code that runs the rest may not be the code that began it
+            results.provenance.setdefault("resumed", []).append(
+                {"at_task": results.finished_tasks, "git_commit": provenance()["git_commit"]})
+        results.warnings = step_cap_warnings(self.features, self.config.eval.max_steps)
+        for message in results.warnings:
+            self.events.warned(message)
+        results.save(self.out)  # a new run's first file; a resumed one gains what newer code records
+        self._load_trained()
+
+    def _load_trained(self) -> None:
+        """The state after the last trained stage; a stage cut short while training is trained again."""
+        results = self.results
+        # Runs from before trained_tasks existed count only finished tasks.
+        trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
+        if trained:
+            self.algo.load_state_dict(_load_checkpoint(checkpoint_path(self.out, trained - 1)))
+        results.evaluations = [e for e in results.evaluations if e.after_task < trained]
+        results.train = results.train[:sum(stage.row < trained for stage in self.plan)]
+
+    def _describe(self, stage: Stage) -> str:
+        if len(stage.trains) == 1:
+            return self.features[stage.row].instruction
+        return f"all {len(stage.trains)} tasks at once"
+
+    def _train(self, s: int, stage: Stage, evaluate: bool) -> None:
+        """Train stage s, then checkpoint it (before its row is evaluated: see the module doc).
+
+        A stage of one task evaluates that task while it trains; a joint stage (multitask)
+        has no current task to follow and trains as task ``stage.row``.
+        """
+        k, algo, config = stage.row, self.algo, self.config
+        torch.manual_seed(task_torch_seed(config.seed, s))
+        if s == 0:
+            algo.policy.fit_proprio_normalisation(np.concatenate([self.features[t].proprio for t in stage.trains]))
+        for t in stage.trains:
+            algo.start_task(t, self.features[t])
+        data = WindowDataset({t: self.features[t] for t in stage.trains}, config.policy.history, config.policy.chunk)
+        when = eval_epochs(config) if evaluate and len(stage.trains) == 1 else set()
+        best: list[tuple[float, dict]] = []  # LIBERO's rule: the strictly best evaluation's weights
+
+        def evaluate_epoch(epoch: int) -> None:
+            evaluation = self._record(self._evaluate(k, epoch, k))
+            if config.eval.select == "libero" and (not best or evaluation.rate > best[0][0]):
+                best[:] = [(evaluation.rate, algo.snapshot())]
+
+        def after_epoch(stats: EpochStats) -> None:
+            self.events.epoch_done(s, stats)
+            if stats.epoch in when:
+                evaluate_epoch(stats.epoch)
+
+        if 0 in when:
+            evaluate_epoch(0)
+        stats = train_task(algo.policy, k, data, config.train, task_batch_rng(config.seed, s), after_epoch,
+                           algo.extra_loss(k), algo.after_step)
+        if best:
+            algo.restore(best[0][1])
+        for t in stage.trains:
+            algo.end_task(t, data)
+        with atomic_path(checkpoint_path(self.out, k)) as tmp:
+            torch.save(algo.state_dict(), tmp)
+        self.results.train.append([vars(epoch) for epoch in stats])
+        self.results.trained_tasks = k + 1
+        self.results.save(self.out)
+
+    def _evaluate_row(self, stage: Stage) -> None:
+        """The evaluations of the stage's row not yet stored, then the stage counts as finished."""
+        k = stage.row
+        done = {e.task for e in self.results.evaluations if e.after_task == k and e.epoch is None}
+        for j in stage.evaluates:
+            if j not in done:
+                self._record(self._evaluate(k, None, j))
+        self.results.extra = self.algo.report()
+        self.results.finished_tasks = k + 1
+        self.results.save(self.out)
+
+    def _record(self, evaluation: Evaluation) -> Evaluation:
+        self.results.evaluations.append(evaluation)
+        self.results.save(self.out)
+        self.events.evaluated(evaluation)
+        return evaluation
+
+    # -- one evaluation ------------------------------------------------------------------
+    def _evaluate(self, after_task: int, epoch: int | None, task: int) -> Evaluation:
+        """Task ``task``'s evaluation at this point: rolled out, or copied from an identical one."""
+        identity = self.identity(after_task, epoch, task)
+        earlier = self._identical(identity)
+        if earlier is not None:
+            source = earlier.reused_from or {"after_task": earlier.after_task, "epoch": earlier.epoch}
+            return replace(earlier, after_task=after_task, epoch=epoch, seconds=0.0, reused_from=source)
+        with self.algo.evaluating(task):
+            episodes, seconds = self.evaluator.evaluate(self.algo.policy, self._job(after_task, epoch, task))
+        return Evaluation(
+            after_task=after_task, epoch=epoch, task=task, episodes=len(episodes),
+            successes=sum(r.success for r in episodes), episode_results=[r.to_dict() for r in episodes],
+            seconds=seconds, fingerprint=identity,
+        )
+
+    def _job(self, after_task: int, epoch: int | None, task: int, first_state: int = 0,
+             episodes: int | None = None, seed: int | None = None) -> EvalJob:
+        seed = self.config.seed if seed is None else seed
+        stage = "final" if epoch is None else f"epoch{epoch:03d}"
+        return EvalJob(
+            task=task, task_id=self.results.task_ids[task], language=self.features[task].language,
+            first_state=first_state, episodes=episodes or self.config.eval.episodes, seed=seed,
+            sampling_seed=_sampling_seed(seed, after_task, epoch, task),
+            label=f"after{after_task:02d}/task{task:02d}-{stage}",
+        )
+
+    def identity(self, after_task: int, epoch: int | None, task: int) -> str:
+        """A hash of what an evaluation's episodes depend on: the policy as task ``task`` acts
+        (``Algorithm.fingerprint``), the task, the settings, and the sampling seed if the head samples."""
+        e = self.config.eval
+        parts = [self.algo.fingerprint(task), task, self.results.task_ids[task], self.results.suite,
+                 e.episodes, e.max_steps, e.greedy, self.config.seed]
+        if self.algo.policy.head.samples(e.greedy):
+            parts.append(_sampling_seed(self.config.seed, after_task, epoch, task))
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+    def _identical(self, identity: str) -> Evaluation | None:
+        if not self.config.eval.reuse_identical or not self.evaluator.may_copy:
+            return None
+        return next((e for e in self.results.evaluations if e.fingerprint == identity), None)
+
+
+def _sampling_seed(seed: int, after_task: int, epoch: int | None, task: int) -> int:
+    """A sampling head's stream for one evaluation; a row's evaluation (epoch None) is apart
+    from every in-training one, epoch 0 included."""
+    return derived_seed(seed, after_task, 0 if epoch is None else epoch + 1, task)
+
+
+def _request_differences(req: RunRequest, results: RunResults) -> list[str]:
+    """``what: requested → stored`` for every way the stored run differs from ``req``."""
+    stored = RunConfig.from_dict(results.config)
+    requested = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options).config
+    changed = [f"{name}: {mine!r} → {theirs!r}" for name, mine, theirs in (
+        ("suite", req.suite, results.suite), ("algo", req.algo, results.algo),
+        ("tasks", list(req.task_ids), results.task_ids), ("algo options", dict(req.algo_options), results.algo_options),
+    ) if mine != theirs]
+    return changed + requested.differences(stored)
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
@@ -137,128 +376,6 @@ def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfi
     return features
 
 
-def _continue(out: Path, results: RunResults, features: dict[int, TaskFeatures], events: Events,
-              video: bool) -> RunResults:
-    config = RunConfig.from_dict(results.config)
-    results.config = config.to_dict()  # settings added since the run began, at their defaults
-    results.warnings = step_cap_warnings(features, config.eval.max_steps)
-    for message in results.warnings:
-        events.warned(message)
-    results.save(out)  # a new run's first file; a resumed one gains what newer code records (warnings, commit)
-    algo = algorithm_class(results.algo)(config, len(results.task_ids), **results.algo_options)
-    algo.features = features
-    # Runs from before trained_tasks existed count only finished tasks.
-    trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
-    if trained:
-        algo.load_state_dict(_load_checkpoint(checkpoint_path(out, trained - 1)))
-    # A task cut short while training is trained again, from its start.
-    results.evaluations = [e for e in results.evaluations if e.after_task < trained]
-    results.train = results.train[:trained]
-    evaluator = Evaluator(results, features, config, out / VIDEOS if video else None)
-    # The algorithms' own hooks (EWC's Fisher, PackNet's pruning, a user's) run torch outside
-    # the trainer too: pin the whole run, not only the training loop.
-    try:
-        with torch_threads(config.train.threads):
-            if algo.joint:
-                _learn_jointly(algo, results, features, config, evaluator, out, events)
-            else:
-                k = results.finished_tasks
-                if trained > k:
-                    events.task_started(k, len(results.task_ids), f"{features[k].instruction} {RESUMED_ROW}")
-                    _evaluate_row(k, _row(k), algo, results, evaluator, out, events)
-                for k in range(results.finished_tasks, len(results.task_ids)):
-                    _learn_task(k, algo, results, features, config, evaluator, out, events)
-    finally:
-        evaluator.close()
-    return results
-
-
-def _learn_jointly(algo: Algorithm, results: RunResults, features: dict[int, TaskFeatures],
-                   config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
-    """Multitask: one training stage on every task's windows, then every task evaluated."""
-    last = len(results.task_ids) - 1
-    row = list(range(last + 1))
-    if results.trained_tasks == last + 1:
-        if results.finished_tasks < last + 1:
-            events.task_started(0, 1, f"all {last + 1} tasks at once {RESUMED_ROW}")
-        _evaluate_row(last, row, algo, results, evaluator, out, events)
-        return
-    events.task_started(0, 1, f"all {last + 1} tasks at once")
-    torch.manual_seed(task_torch_seed(config.seed, 0))
-    algo.policy.fit_proprio_normalisation(np.concatenate([f.proprio for f in features.values()]))
-    everything = WindowDataset(features, config.policy.history, config.policy.chunk)
-    stats = train_task(algo.policy, 0, everything, config.train, task_batch_rng(config.seed, 0),
-                       lambda s: events.epoch_done(0, s))
-    _finish_stage(last, row, [stats], algo, results, evaluator, out, events)
-
-
-def _finish_stage(k: int, evaluate: list[int], stats: list, algo: Algorithm, results: RunResults,
-                  evaluator: Evaluator, out: Path, events: Events) -> None:
-    """Checkpoint the trained stage, then evaluate row k (the checkpoint first: see the module doc)."""
-    with atomic_path(checkpoint_path(out, k)) as tmp:
-        torch.save(algo.state_dict(), tmp)
-    results.train.extend([vars(s) for s in run] for run in stats)
-    results.trained_tasks = k + 1
-    results.save(out)
-    _evaluate_row(k, evaluate, algo, results, evaluator, out, events)
-
-
-def _row(k: int) -> list[int]:
-    """The tasks of row k in evaluation order: k first, while its envs are still up."""
-    return [k, *range(k)]
-
-
-def _evaluate_row(k: int, evaluate: list[int], algo: Algorithm, results: RunResults, evaluator: Evaluator,
-                  out: Path, events: Events) -> None:
-    """The evaluations of row k not yet stored, then stage k counts as finished."""
-    done = {e.task for e in results.evaluations if e.after_task == k and e.epoch is None}
-    for j in evaluate:
-        if j in done:
-            continue
-        evaluation = evaluator.run(algo, after_task=k, epoch=None, task=j)
-        results.evaluations.append(evaluation)
-        results.save(out)
-        events.evaluated(evaluation)
-    results.extra = algo.report()
-    results.finished_tasks = k + 1
-    results.save(out)
-
-
-def _learn_task(k: int, algo: Algorithm, results: RunResults, features: dict[int, TaskFeatures],
-                config: RunConfig, evaluator: Evaluator, out: Path, events: Events) -> None:
-    events.task_started(k, len(results.task_ids), features[k].instruction)
-    torch.manual_seed(task_torch_seed(config.seed, k))
-    if k == 0:
-        algo.policy.fit_proprio_normalisation(features[0].proprio)
-    algo.start_task(k, features[k])
-    current = WindowDataset({k: features[k]}, config.policy.history, config.policy.chunk)
-    best: dict[str, Any] = {"rate": -1.0, "state": None}
-    when = eval_epochs(config)
-
-    def evaluate(epoch: int) -> None:
-        evaluation = evaluator.run(algo, after_task=k, epoch=epoch, task=k)
-        results.evaluations.append(evaluation)
-        results.save(out)
-        events.evaluated(evaluation)
-        if config.eval.select == "libero" and evaluation.rate > best["rate"]:  # strictly better only
-            best.update(rate=evaluation.rate, state=algo.snapshot())
-
-    def after_epoch(stats: EpochStats) -> None:
-        events.epoch_done(k, stats)
-        if stats.epoch in when:
-            evaluate(stats.epoch)
-
-    if 0 in when:
-        evaluate(0)
-    stats = train_task(algo.policy, k, algo.training_data(k, current), config.train,
-                       task_batch_rng(config.seed, k), after_epoch, algo.extra_loss(k),
-                       algo.after_step)
-    if best["state"] is not None:
-        algo.restore(best["state"])
-    algo.end_task(k, current)
-    _finish_stage(k, _row(k), [stats], algo, results, evaluator, out, events)
-
-
 def _load_checkpoint(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise T2SError(f"{path} is missing: the run cannot resume without the last finished task's checkpoint")
@@ -266,84 +383,3 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # truncation, foreign pickles
         raise T2SError(f"cannot read {path} ({err}); delete the run or restore the file") from None
-
-
-class Evaluator:
-    """Evaluations of a run: one env pool at a time (the task being evaluated).
-
-    ``video``: a folder that gets one MP4 per episode, grouped by evaluation:
-    ``after03/task01-final/ep000-fail.mp4`` (row 3 of the success matrix) or
-    ``after03/task03-epoch020/…`` (task 3 while it trains).
-    """
-
-    def __init__(self, results: RunResults, features: dict[int, TaskFeatures], config: RunConfig,
-                 video: Path | None = None) -> None:
-        self.results, self.features, self.config, self.video = results, features, config, video
-        self.pool = None
-
-    def run(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> Evaluation:
-        identity = self.identity(algo, after_task, epoch, task)
-        earlier = self._identical(identity)
-        if earlier is not None:
-            source = earlier.reused_from or {"after_task": earlier.after_task, "epoch": earlier.epoch}
-            return replace(earlier, after_task=after_task, epoch=epoch, seconds=0.0, reused_from=source)
-        return self._roll_out(algo, after_task, epoch, task, identity)
-
-    def identity(self, algo: Algorithm, after_task: int, epoch: int | None, task: int) -> str:
-        """A hash of what an evaluation's episodes depend on: the policy as task ``task`` acts
-        (``Algorithm.fingerprint``), the task, the settings, and the sampling seed if the head samples."""
-        e = self.config.eval
-        parts = [algo.fingerprint(task), task, self.results.task_ids[task], self.results.suite,
-                 e.episodes, e.max_steps, e.greedy, self.config.seed]
-        if algo.policy.head.samples(e.greedy):
-            parts.append(self._sampling_seed(after_task, epoch, task))
-        return hashlib.sha256(repr(parts).encode()).hexdigest()
-
-    def _identical(self, identity: str) -> Evaluation | None:
-        if not self.config.eval.reuse_identical or self.video is not None:
-            return None
-        return next((e for e in self.results.evaluations if e.fingerprint == identity), None)
-
-    def _sampling_seed(self, after_task: int, epoch: int | None, task: int) -> int:
-        return derived_seed(self.config.seed, after_task, epoch or 0, task)
-
-    def _roll_out(self, algo: Algorithm, after_task: int, epoch: int | None, task: int, identity: str) -> Evaluation:
-        from t2s.envs.rollout import PolicyActor
-        from t2s.envs.suites import evaluation_init_states
-        from t2s.envs.video import VideoRecorder
-
-        task_id = self.results.task_ids[task]
-        pool = self._pool(task_id)
-        states = evaluation_init_states(self.results.suite, task_id)
-        episodes = min(self.config.eval.episodes, len(states))
-        actor = PolicyActor(algo.policy, algo.policy_task(task), self.features[task].language,
-                            greedy=self.config.eval.greedy, threads=self.config.eval.threads,
-                            seed=self._sampling_seed(after_task, epoch, task))  # never training's stream
-        stage = "final" if epoch is None else f"epoch{epoch:03d}"
-        recorder = VideoRecorder(self.video / f"after{after_task:02d}" / f"task{task:02d}-{stage}") if self.video else None
-        start = time.perf_counter()
-        with algo.evaluating(task), actor:  # the actor gathers the tokens as evaluation sees them
-            episode_results = pool.evaluate(actor, states, range(episodes), self.config.eval.max_steps,
-                                            self.config.seed, recorder.finish if recorder else None,
-                                            recorder.frame if recorder else None)
-        return Evaluation(
-            after_task=after_task, epoch=epoch, task=task, episodes=episodes,
-            successes=sum(r.success for r in episode_results),
-            episode_results=[r.to_dict() for r in episode_results],
-            seconds=time.perf_counter() - start, fingerprint=identity,
-        )
-
-    def _pool(self, task_id: int):
-        from t2s.envs.rollout import EnvPool, EnvSpec
-
-        f = next(f for f in self.features.values() if f.task_id == task_id)
-        spec = EnvSpec(self.results.suite, task_id, f.meta["image_size"][0], f.render_profile, self.config.policy.visual)
-        if self.pool is None or self.pool.spec != spec:
-            self.close()
-            self.pool = EnvPool(spec, min(self.config.eval.workers, self.config.eval.episodes))
-        return self.pool
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.close()
-            self.pool = None

@@ -1,105 +1,90 @@
-"""Single-task behaviour cloning and its evaluation: ``t2s train`` and ``t2s eval``.
+"""``t2s train`` and ``t2s eval``: one task, as a one-task lifelong run.
 
-A run directory holds everything one needs to trust and redo its numbers::
+``t2s train`` makes RUN a lifelong run of that one task (``t2s.lifelong.runner.LifelongRun``)
+and trains it without evaluating; its policy is bit for bit what ``t2s run --tasks I``
+trains, because it is the same run (tested). ``t2s eval`` rolls the trained policy out
+through the run's own evaluator, with the seeds the run's final evaluation uses::
 
-    RUN/run.json     what was trained: task, data, feature cache key, full resolved config,
-                     seed, versions and commit, per-epoch losses and wall times
-    RUN/policy.pt    the trained policy (config and token selections inside)
-    RUN/eval.json    every evaluation episode (init state, seed, success, steps, failure)
+    RUN/results.json           the run: task, data, features, full resolved config, seed,
+                               versions and commit, per-epoch losses and wall times
+    RUN/checkpoints/task_0.pt  the trained algorithm (policy, token selections)
+    RUN/eval.json              every evaluation episode (init state, seed, success, steps, failure)
     RUN/eval_states_K-M.json   the same for init states K..M when they do not start at 0:
-                     a held-out check of a setting chosen on states 0.. keeps that result
+                               a held-out check of a setting chosen on states 0.. keeps that result
 
-The policy is a T2S policy planned for one task (its pools hold that task's tokens only),
-trained with the seeds of a run's task 0, so it is bit for bit what a one-task lifelong run
-(``t2s run --tasks I``) trains (tested); a run planned for more tasks gives its first task
-the j tokens most similar to its instruction out of the larger pool instead. Or, with
-``architecture="linear"``, the baselines' ``nn.Linear`` twin of the same sizes.
+``t2s run --resume RUN`` completes the directory as a one-task lifelong run (its row
+evaluated into results.json). A T2S policy planned for one task holds that task's tokens
+only; a run planned for more tasks gives its first task the j tokens most similar to its
+instruction out of the larger pool instead. ``--policy linear`` trains the baselines'
+``nn.Linear`` twin of the same sizes (SEQUENTIAL's policy).
 """
 
 from __future__ import annotations
 
 import json
-import time
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
-
 from t2s import T2SError
-from t2s.data.dataset import WindowDataset
-from t2s.data.features import TaskFeatures, load_features
 from t2s.files import write_text
 from t2s.lifelong.config import RunConfig
-from t2s.lifelong.trainer import EpochStats, train_task
+from t2s.lifelong.evaluation import RolloutEvaluator
+from t2s.lifelong.results import RESULTS_FILE
+from t2s.lifelong.runner import CHECKPOINTS, Events, LifelongRun, RunRequest
+from t2s.lifelong.trainer import EpochStats
 from t2s.provenance import provenance
-from t2s.seeding import task_batch_rng, task_torch_seed
 
-RUN_FILE, POLICY_FILE, EVAL_FILE = "run.json", "policy.pt", "eval.json"
-
-
-def find_task_features(data: Path, suite: str, task_id: int, vision_form: str) -> TaskFeatures:
-    """The cached features of (suite, task) among the demo files under ``data``."""
-    found = [f for f in load_features(data, vision_form=vision_form) if (f.suite, f.task_id) == (suite, task_id)]
-    if not found:
-        raise T2SError(f"{data} holds no demos of {suite} task {task_id}; generate them with "
-                       f"`t2s demos generate --suite {suite} --tasks {task_id} --out {data}`")
-    return found[0]
+EVAL_FILE = "eval.json"
+#: ``t2s train --policy`` -> the algorithm whose policy it is
+ARCHITECTURES = {"t2s": "t2s", "linear": "sequential"}
 
 
 def train_single(
     suite: str, task_id: int, data: Path, out: Path, config: RunConfig,
     overwrite: bool = False, progress: Callable[[EpochStats], None] | None = None,
     architecture: str = "t2s",
-) -> dict[str, Any]:
-    """Train a one-task policy on ``data``'s features of (suite, task); returns run.json."""
-    from t2s.models.policy import T2SPolicy, make_policy
-
+) -> LifelongRun:
+    """Train a one-task run of (suite, task) on ``data``'s features; returns the trained run."""
+    if architecture not in ARCHITECTURES:
+        raise T2SError(f"unknown policy architecture {architecture!r}; choose one of: {', '.join(ARCHITECTURES)}")
     out = Path(out)
-    if (out / POLICY_FILE).exists() and not overwrite:
-        raise T2SError(f"{out} already holds a trained policy; pick another --out or pass --overwrite")
-    features = find_task_features(data, suite, task_id, config.policy.visual)
-    torch.manual_seed(task_torch_seed(config.seed, 0))  # as task 0 of a run: the same draws
-    policy = make_policy(architecture, config.policy, num_tasks=1)
-    policy.fit_proprio_normalisation(features.proprio)
-    if isinstance(policy, T2SPolicy):
-        policy.add_task(0, features.language)
-    dataset = WindowDataset({0: features}, config.policy.history, config.policy.chunk)
-    start = time.perf_counter()
-    history = train_task(policy, 0, dataset, config.train, task_batch_rng(config.seed, 0), progress=progress)
-    run = {
-        "kind": "single-task",
-        "suite": suite,
-        "task_id": task_id,
-        "instruction": features.instruction,
-        "architecture": architecture,
-        "data": str(Path(data).resolve()),
-        "features": {"path": str(features.path), "key": features.meta["key"],
-                     "source_sha256": features.meta["source_sha256"]},
-        "render_profile": features.render_profile,
-        "image_size": features.meta["image_size"][0],
-        "demos": len(features.lengths),
-        "windows": len(dataset),
-        "config": config.to_dict(),
-        "seed": config.seed,
-        "train": [vars(h) for h in history],
-        "train_seconds": time.perf_counter() - start,
-        **provenance(),
-    }
-    policy.save(out / POLICY_FILE)
-    write_text(out / RUN_FILE, json.dumps(run, indent=2) + "\n")
+    if (out / RESULTS_FILE).exists():
+        if not overwrite:
+            raise T2SError(f"{out} already holds a run; pick another --out, or pass --overwrite to train it "
+                           "again from scratch")
+        _clear(out)
+    events = Events(epoch_done=lambda s, stats: progress(stats)) if progress else None
+    run = LifelongRun.start(RunRequest(suite, ARCHITECTURES[architecture], [task_id], data, out, config), events)
+    run.train_first_stage()
     return run
 
 
-def read_run(run_dir: Path) -> dict[str, Any]:
-    path = Path(run_dir) / RUN_FILE
-    if not path.is_file():
-        raise T2SError(f"{run_dir} is not a training run (no {RUN_FILE}); train one with `t2s train`")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise T2SError(f"{path} is damaged ({err}); train the run again") from None
+def _clear(out: Path) -> None:
+    """What an earlier training left in ``out`` (asked for with --overwrite)."""
+    (out / RESULTS_FILE).unlink()
+    shutil.rmtree(out / CHECKPOINTS, ignore_errors=True)
+    for stale in out.glob("eval*.json"):
+        stale.unlink()
+
+
+def open_trained(run_dir: Path) -> LifelongRun:
+    """The one-task run in ``run_dir``, trained."""
+    run_dir = Path(run_dir)
+    if not (run_dir / RESULTS_FILE).is_file():
+        older = (" (its run.json and policy.pt are an older t2s's: train it again)"
+                 if (run_dir / "run.json").exists() else "")
+        raise T2SError(f"{run_dir} is not a training run (no {RESULTS_FILE}){older}; train one with `t2s train`")
+    run = LifelongRun.open(run_dir)
+    results = run.results
+    if len(results.task_ids) != 1:
+        raise T2SError(f"{run_dir} is a lifelong run of {len(results.task_ids)} tasks: its evaluations are in "
+                       f"{RESULTS_FILE} (`t2s metrics`, `t2s report`); `t2s eval` evaluates a `t2s train` run")
+    if not max(results.trained_tasks, results.finished_tasks):
+        raise T2SError(f"{run_dir} has not been trained to the end (no checkpoint): run `t2s train` again "
+                       "with --overwrite")
+    return run
 
 
 def eval_file(first_state: int, episodes: int) -> str:
@@ -115,50 +100,31 @@ def evaluate_single(
 
     ``video``: a folder for one MP4 per episode (``t2s.envs.video``).
     """
-    from t2s.envs.rollout import EnvPool, EnvSpec, EpisodeResult, PolicyActor
     from t2s.envs.suites import evaluation_init_states
-    from t2s.envs.video import VideoRecorder
-    from t2s.models.policy import Policy
 
-    run_dir = Path(run_dir)
-    run = read_run(run_dir)
-    config = RunConfig.from_dict(run["config"])
+    run = open_trained(run_dir)
+    results, config = run.results, run.config
+    task_id = results.task_ids[0]
     episodes = episodes or config.eval.episodes
     seed = config.seed if seed is None else seed
-    init_states = evaluation_init_states(run["suite"], run["task_id"])
+    available = len(evaluation_init_states(results.suite, task_id))
     if episodes < 1:
         raise T2SError(f"--episodes must be at least 1, not {episodes}")
-    if first_state < 0 or first_state + episodes > len(init_states):
+    if first_state < 0 or first_state + episodes > available:
         raise T2SError(
             f"--first-state {first_state} with --episodes {episodes} asks for init states {first_state}.."
-            f"{first_state + episodes - 1}, but the suite has 0..{len(init_states) - 1}: lower one of them")
-    out = run_dir / eval_file(first_state, episodes)
+            f"{first_state + episodes - 1}, but the suite has 0..{available - 1}: lower one of them")
+    out = Path(run_dir) / eval_file(first_state, episodes)
     if out.exists() and not overwrite:
         raise T2SError(f"{out} exists; pass --overwrite to replace it")
-    policy = Policy.load(run_dir / POLICY_FILE)
-    language = np.load(Path(run["features"]["path"]) / "language.npy")
-    actor = PolicyActor(policy, 0, language, greedy=config.eval.greedy, threads=config.eval.threads, seed=seed)
-    spec = EnvSpec(run["suite"], run["task_id"], run["image_size"], run["render_profile"], config.policy.visual)
-    recorder = VideoRecorder(video) if video is not None else None
-    start = time.perf_counter()
-
-    def episode_done(result: EpisodeResult) -> None:
-        if recorder is not None:
-            recorder.finish(result)
-        if on_episode is not None:
-            on_episode(result)
-
-    with EnvPool(spec, workers or config.eval.workers) as pool, actor:
-        results = pool.evaluate(actor, init_states, range(first_state, first_state + episodes),
-                                config.eval.max_steps, seed, episode_done,
-                                recorder.frame if recorder is not None else None)
-    successes = sum(r.success for r in results)
+    run.evaluator = RolloutEvaluator(results.suite, run.features, config, video, workers, on_episode)
+    episode_results, seconds = run.roll_out(0, first_state, episodes, seed)
+    successes = sum(r.success for r in episode_results)
     report = {
-        "suite": run["suite"], "task_id": run["task_id"], "episodes": episodes, "first_state": first_state,
-        "successes": successes,
-        "success_rate": successes / episodes, "seed": seed, "max_steps": config.eval.max_steps,
-        "render_profile": run["render_profile"], "eval_seconds": time.perf_counter() - start,
-        "results": [r.to_dict() for r in results], **provenance(),
+        "suite": results.suite, "task_id": task_id, "episodes": episodes, "first_state": first_state,
+        "successes": successes, "success_rate": successes / episodes, "seed": seed,
+        "max_steps": config.eval.max_steps, "render_profile": run.features[0].render_profile,
+        "eval_seconds": seconds, "results": [r.to_dict() for r in episode_results], **provenance(),
     }
     write_text(out, json.dumps(report, indent=2) + "\n")
     return {**report, "file": str(out)}

@@ -68,7 +68,8 @@ def train_task(
     """Train ``policy`` on task ``task`` for ``config.epochs`` epochs; one stats row per epoch.
 
     ``after_epoch`` runs after each epoch (evaluation, checkpoints); ``progress`` too, for
-    display. ``after_step`` runs after each optimiser step (PackNet restores frozen weights). The batch order comes from ``rng`` alone, so a seed fixes the whole run.
+    display. ``after_step`` runs after each optimiser step (PackNet restores frozen weights).
+    The batch order comes from ``rng`` alone, so a seed fixes the whole run.
     """
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     per_epoch = math.ceil(len(data) / config.batch_size)

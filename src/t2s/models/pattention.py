@@ -6,7 +6,8 @@ the key and value tokens that the current task selected from this layer's pool o
 Storage, and why: the invariant "training task k cannot change tasks < k" must survive a
 real optimizer. AdamW's weight decay and momentum move every parameter it holds whose
 ``.grad`` is set, an all-zero gradient included, so a pool kept as one big ``Parameter``
-would decay and drift the rows that earlier tasks own. Here a token that no task uses yet lives in a plain buffer (``fresh_keys`` /
+would decay and drift the rows that earlier tasks own. Here a token that no task uses yet
+lives in a plain buffer (``fresh_keys`` /
 ``fresh_values``: its initial value, needed for the similarity of step 1); when task k
 selects it as task-specific it is copied into task k's own ``Parameter`` block
 (``key_blocks[k]``, ``value_blocks[k]``, rows in ascending token index). So:
@@ -28,7 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import torch
@@ -36,14 +37,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from t2s import T2SError
+from t2s.dataclass_checks import INIT_ONLY, check_choices, stored_differences
 
 Normalisation = Literal["softmax", "l2_gelu"]
 Guidance = Literal["language", "task_id", "naive"]
-NORMALISATIONS = ("softmax", "l2_gelu")
-GUIDANCES = ("language", "task_id", "naive")
-# Fields that only shape the initial values; every value they produce is in the state dict,
-# so a checkpoint loads into a layer whose config differs only in these.
-INIT_ONLY_FIELDS = ("n_layers", "model_dim", "seed")
 # Key init per Θ. l2_gelu divides the scores by their norm, so Tokenformer's N(0, 0.02) only
 # sets how fast Adam turns the keys. A softmax needs scores of unit scale to start away
 # from uniform attention: unit keys, with the 1/√d_in of dot-product attention in the
@@ -82,13 +79,13 @@ class PattentionConfig:
     n_tokens: int
     num_tasks: int
     mu: float = 0.9
-    normalisation: Normalisation = "softmax"
+    normalisation: Normalisation = "l2_gelu"  # as PolicyConfig's (measured there): one default
     guidance: Guidance = "language"
-    n_layers: int = 1
-    model_dim: int | None = None
+    n_layers: int = field(default=1, metadata=INIT_ONLY)
+    model_dim: int | None = field(default=None, metadata=INIT_ONLY)
     embed_dim: int = 384
     eps: float = 1e-6
-    seed: int = 0
+    seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:
         for name in ("d_in", "d_out", "n_tokens", "num_tasks", "n_layers", "embed_dim"):
@@ -102,12 +99,7 @@ class PattentionConfig:
             )
         if not 0.0 <= self.mu <= 1.0:
             raise T2SError(f"PattentionConfig.mu must lie in [0, 1], got {self.mu}")
-        if self.normalisation not in NORMALISATIONS:
-            raise T2SError(
-                f"PattentionConfig.normalisation must be one of {NORMALISATIONS}, got {self.normalisation!r}"
-            )
-        if self.guidance not in GUIDANCES:
-            raise T2SError(f"PattentionConfig.guidance must be one of {GUIDANCES}, got {self.guidance!r}")
+        check_choices(self)
 
     @property
     def tokens_per_task(self) -> int:
@@ -381,12 +373,7 @@ class Pattention(nn.Module):
             raise T2SError(
                 f"checkpoint has no config for {where}: it was not saved from a t2s Pattention layer"
             )
-        saved, mine = extra["config"], asdict(self.config)
-        diff = [
-            f"{f.name}: checkpoint {saved.get(f.name)!r}, layer {mine[f.name]!r}"
-            for f in fields(self.config)
-            if f.name not in INIT_ONLY_FIELDS and saved.get(f.name) != mine[f.name]
-        ]
+        diff = stored_differences(extra["config"], self.config, "layer")
         if diff:
             raise T2SError(
                 f"checkpoint does not fit {where} (" + "; ".join(diff) + "); "

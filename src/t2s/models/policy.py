@@ -35,7 +35,7 @@ import hashlib
 import itertools
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -46,6 +46,7 @@ from torch import Tensor, nn
 
 import t2s.models.pattention as pools
 from t2s import T2SError
+from t2s.dataclass_checks import INIT_ONLY, check_choices, stored_differences
 from t2s.files import atomic_path
 from t2s.models.heads import GMMHead, Head, MSEHead
 from t2s.models.pattention import Guidance, Normalisation, Pattention, PattentionConfig, TaskTokens
@@ -54,8 +55,6 @@ from t2s.models.transformer import LayerFactory, TemporalTransformer, linear_fac
 HeadKind = Literal["gmm", "mse"]
 VisualForm = Literal["pooled", "map"]
 CHECKPOINT_FORMAT = "t2s-policy/1"
-# Only shapes the initial values, all of which are in the state dict.
-INIT_ONLY_FIELDS = ("seed",)
 
 
 @dataclass(frozen=True)
@@ -99,17 +98,14 @@ class PolicyConfig:
     mu: float = 0.9
     normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
-    seed: int = 0
+    seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type == "int" and value < 1 and f.name != "seed":
                 raise T2SError(f"PolicyConfig.{f.name} must be >= 1, got {value}")
-        choices = {"head": ("gmm", "mse"), "visual": ("pooled", "map")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise T2SError(f"PolicyConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_choices(self)
         if not 0.0 <= self.dropout < 1.0 or self.ensemble_decay < 0.0:
             raise T2SError(
                 f"PolicyConfig: dropout must lie in [0, 1) and ensemble_decay be >= 0, "
@@ -388,9 +384,7 @@ class Policy(nn.Module):
         mine = self.get_extra_state()
         diff = [f"{k}: checkpoint {state.get(k)!r}, policy {mine[k]!r}" for k in ("kind", "num_tasks")
                 if state.get(k) != mine[k]]
-        saved = state.get("config", {})
-        diff += [f"{k}: checkpoint {saved.get(k)!r}, policy {v!r}" for k, v in mine["config"].items()
-                 if k not in INIT_ONLY_FIELDS and saved.get(k) != v]
+        diff += stored_differences(state.get("config", {}), self.config, "policy")
         if diff:
             raise T2SError("the checkpoint does not fit this policy (" + "; ".join(diff) + "); "
                            "build the policy from the checkpoint with load(path)")

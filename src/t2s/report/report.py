@@ -38,8 +38,10 @@ def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None
 def table_one(runs: list[RunResults], diag: str) -> str:
     """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs."""
     groups: dict[tuple[str, str], list[tuple]] = defaultdict(list)
-    for run in runs:
-        groups[(run.algo, run.suite)].append(_row_metrics(run, diag))
+    profiles = {run.config.get("profile") for run in runs}
+    for run in runs:  # runs of other options or profiles are other rows, never averaged together
+        row = run.label + (f" · {run.config.get('profile')}" if len(profiles) > 1 else "")
+        groups[(row, run.suite)].append(_row_metrics(run, diag))
     suites = sorted({s for _, s in groups}, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else 9, s))
     algos = sorted({a for a, _ in groups})
     header = "| algorithm | " + " | ".join(f"{s} FWT ↑ | NBT ↓ | AUC ↑" for s in suites) + " |"
@@ -76,7 +78,10 @@ def _tokens_md(run: RunResults) -> list[str]:
         cells = [f"{100 * t[key]:.1f}" for t in per_task]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {100 * tokens['mean'][key]:.1f} | "
                      f"{100 * tokens['paper_mean']:.0f} (unspecified which) |")
-    return ["Trainable tokens per task, summed over all Pattention layers:", "", *lines, ""]
+    note = (f"The paper does not say which share its {100 * tokens['paper_mean']:.0f} % is. Fresh tokens are "
+            f"disjoint across tasks, so the mean trained / pool share is at most 1/{len(per_task)}, and the first "
+            "task trains all its active tokens: over several tasks only the pool share can come near it.")
+    return ["Trainable tokens per task, summed over all Pattention layers:", "", *lines, "", note, ""]
 
 
 def _capacity_md(policy: dict) -> list[str]:
@@ -126,7 +131,8 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         "# t2s report", "",
         "Success rates in %. FWT, NBT and AUC under each reading of the diagonal r[m][m] (`t2s metrics "
         "--diag`); the off-diagonal entries are always the evaluations after each task was finished. NBT "
-        "averages tasks 1..M−1; mean ± standard error where several runs share suite and algorithm. "
+        "averages tasks 1..M−1; mean ± standard error where several runs share suite, algorithm, its "
+        "options and profile. "
         "Multitask rows give the mean final success in the FWT column (no transfer metrics).", "",
     ]
     for diag in DIAGS:
@@ -139,7 +145,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         figures += [tokens] if tokens else []
         config = run.config
         parts += [
-            f"## {run.algo} on {run.suite}, seed {run.seed}", "",
+            f"## {run.label} on {run.suite}, seed {run.seed}", "",
             f"Run `{run_dir}`; profile `{config['profile']}`, {config['train']['epochs']} epochs, "
             f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
             f"each task ended with {_selection(config)}; "

@@ -69,7 +69,8 @@ def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
     """The report.json entry of one finished run."""
     config = run.config
     record = {
-        "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "seed": run.seed,
+        "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "algo_options": run.algo_options,
+        "seed": run.seed,
         "profile": config.get("profile"), "commit": run.provenance.get("git_commit"), "config": config,
         "task_ids": run.task_ids, "success_matrix": run.matrix(),
         "episodes_per_evaluation": config.get("eval", {}).get("episodes"),

@@ -14,7 +14,6 @@ so a cabinet placed or turned differently, or another drawer, needs no new code.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,8 +22,6 @@ from t2s import T2SError
 from t2s.envs.experts import primitives as P
 from t2s.envs.experts.control import Servo, yaw_to_align
 from t2s.envs.experts.scene import Predicate, Scene
-
-Skill = Callable[[Scene, Servo], P.Plan]
 
 _BOX = 6  # mujoco.mjtGeom.mjGEOM_BOX
 HANDLE_TILT = np.deg2rad(12.0)  # approach slightly downward: the long hand clears the table
@@ -352,7 +349,7 @@ def _staging_site(scene: Scene, region: str) -> str | None:
     return None
 
 
-def _put_in_drawer(obj: str, region: str) -> Skill:
+def _put_in_drawer(obj: str, region: str) -> P.Script:
     """Open the drawer if needed, then pick-and-place ``obj`` into it.
 
     An object standing in front of the drawer would end up under it: it is first parked
@@ -375,7 +372,7 @@ def _put_in_drawer(obj: str, region: str) -> Skill:
     return skill
 
 
-def skill_for(scene: Scene, pred: Predicate) -> Skill | None:
+def skill_for(scene: Scene, pred: Predicate) -> P.Script | None:
     """The skill that makes one goal predicate true, or None if none here fits."""
     args = pred.args
     if pred.name == "open" and len(args) == 1 and scene.is_site(args[0]):
@@ -393,11 +390,9 @@ def skill_for(scene: Scene, pred: Predicate) -> Skill | None:
     return None
 
 
-def make_articulated_expert(env):
-    """An expert doing, in order, one skill per goal predicate of ``env``'s task."""
-    from t2s.envs.experts import Expert
-
-    scene = Scene(env)
+def articulated_script(scene: Scene) -> tuple[P.Script, str]:
+    """One skill per goal predicate of the scene's task, in order; and the script's name."""
+    env = scene.env
     goal = scene.goal()
     skills = [skill_for(scene, p) for p in goal]
     if not skills or any(s is None for s in skills):
@@ -413,5 +408,4 @@ def make_articulated_expert(env):
                 return False
         return True
 
-    name = " + ".join(f"{p.name}({', '.join(p.args)})" for p in goal)
-    return Expert(env, script, name)
+    return script, " + ".join(f"{p.name}({', '.join(p.args)})" for p in goal)

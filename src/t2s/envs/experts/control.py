@@ -23,6 +23,8 @@ POS_GAIN = 2.0
 INTEGRAL_GAIN = 0.1
 INTEGRAL_ZONE = 0.03
 OPEN, CLOSE = -1.0, 1.0
+#: No-op action (hand still, fingers open), as LIBERO's evaluation uses for warm-up.
+NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN])
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -78,7 +80,7 @@ class Servo:
     integral: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @classmethod
-    def start(cls, scene: Scene) -> "Servo":
+    def start(cls, scene: Scene) -> Servo:
         return cls(scene=scene, base=top_down(scene.grip_mat()))
 
     def target_mat(self) -> np.ndarray:

@@ -12,9 +12,12 @@ from collections.abc import Callable, Generator
 import numpy as np
 
 from t2s.envs.experts.control import CLOSE, OPEN, Servo
+from t2s.envs.experts.scene import Scene
 
 #: What a primitive or a whole script is: actions out, success flag as return value.
 Plan = Generator[np.ndarray, None, bool]
+#: A skill or a whole expert's plan: given the scene and the servo, the actions to take.
+Script = Callable[[Scene, Servo], Plan]
 
 
 def move_to(

@@ -1,27 +1,34 @@
 """The interface every lifelong algorithm implements, and the registry that names them.
 
-The runner (``t2s.lifelong.runner``) owns the protocol — task order, epochs, evaluations,
-checkpoints, resume — and calls an algorithm only at these points:
+A lifelong run (``t2s.lifelong.runner.LifelongRun``) owns the protocol — epochs,
+evaluations, checkpoints, resume — and asks the algorithm for its plan and its hooks:
 
+    plan(num_tasks)             the training stages and the row of the success matrix each
+                                ends with (one task after another; multitask: all at once)
     start_task(k, features)     before training task k (T2S selects its tokens here)
-    training_data(k, current)   what task k trains on (ER adds its memory, multitask all)
-    extra_loss(k)               a term added to each step's loss (EWC's penalty), or None
+    extra_loss(k)               a term added to each step's loss (EWC's penalty, ER's replay
+                                batch), or None
     after_step()                after every optimiser step (PackNet re-freezes weights)
-    end_task(k, data)           after training task k (EWC's Fisher, PackNet's pruning)
-    policy_task(j), evaluating(j)  how the policy acts when task j is evaluated
-                                (and so its ``fingerprint(j)``: equal ones let the runner
-                                copy an evaluation instead of repeating it)
+    end_task(k, data)           after training task k (EWC's Fisher, PackNet's pruning, ER's memory)
+    evaluating(j)               the policy as it acts when task j is evaluated (PackNet masks
+                                later tasks' weights), and so ``fingerprint(j)``: equal ones let
+                                the run copy an evaluation instead of repeating it
 
 Everything that must survive a resume lives in ``state_dict``. A new algorithm is one
-file: subclass :class:`Algorithm`, decorate it with ``@register("name")`` and import it in
-``algorithms/__init__.py`` (or pass ``--algo package.module:Class`` to load it from anywhere).
+file: subclass :class:`Algorithm` (or :class:`~t2s.lifelong.algorithms.sequential.Sequential`
+to build on plain fine-tuning of the ``nn.Linear`` twin), decorate it with
+``@register("name")`` and import it in ``algorithms/__init__.py`` (or pass
+``--algo package.module:Class`` to load it from anywhere). Its ``option_defaults`` are
+what ``--algo-option name=value`` may set.
 """
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -31,7 +38,7 @@ from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import TaskFeatures
 from t2s.lifelong.config import RunConfig
-from t2s.models.policy import LinearPolicy, Policy
+from t2s.models.policy import Policy
 
 ALGORITHMS: dict[str, type[Algorithm]] = {}
 
@@ -62,43 +69,62 @@ def algorithm_class(name: str) -> type[Algorithm]:
     return ALGORITHMS[name]
 
 
-class Algorithm:
-    """Sequential fine-tuning of the ``nn.Linear`` twin: the behaviour the others build on."""
+@dataclass(frozen=True)
+class Stage:
+    """One training stage of a run: the tasks it trains together, then the row it evaluates."""
+
+    trains: tuple[int, ...]  # task positions
+    evaluates: tuple[int, ...]  # the row's tasks in evaluation order
+
+    @property
+    def row(self) -> int:
+        """The row of the success matrix it fills (``after_task`` in results.json)."""
+        return max(self.trains)
+
+
+def one_task_after_another(num_tasks: int) -> list[Stage]:
+    """LIBERO's protocol: task k alone, then tasks k, 0, …, k-1 (k first, while its envs are up)."""
+    return [Stage((k,), (k, *range(k))) for k in range(num_tasks)]
+
+
+class Algorithm(abc.ABC):
+    """What a run calls; the defaults are the hooks' no-ops and LIBERO's task-by-task plan."""
 
     name: ClassVar[str] = "base"
-    #: Options an algorithm accepts from the command line (name -> default), e.g. EWC's lambda.
-    options: ClassVar[dict[str, Any]] = {}
-    #: Trained once on all tasks together (multitask), not one task after another.
-    joint: ClassVar[bool] = False
+    #: Options an algorithm accepts (``--algo-option name=value``) and their defaults, e.g. EWC's lam.
+    option_defaults: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
-        unknown = set(options) - set(self.options)
+        unknown = set(options) - set(self.option_defaults)
         if unknown:
             raise T2SError(f"algorithm {self.name!r} has no option(s) {sorted(unknown)}; "
-                           f"it takes: {sorted(self.options) or 'none'}")
-        self.config = config
+                           f"it takes: {sorted(self.option_defaults) or 'none'}")
         self.num_tasks = num_tasks
-        self.opts = {**self.options, **options}
+        self.options = {**self.option_defaults, **options}
+        self.config = self.configure(config)
         self.policy: Policy = self.make_policy()
-        self.features: dict[int, TaskFeatures] = {}  # task position -> its cached features (runner's)
+        self.features: dict[int, TaskFeatures] = {}  # task position -> its cached features (the run's)
 
+    def configure(self, config: RunConfig) -> RunConfig:
+        """The run's config with this algorithm's options applied where they set a config
+        field (T2S's ``mu``), so the stored config is the one the run used."""
+        return config
+
+    @abc.abstractmethod
     def make_policy(self) -> Policy:
-        return LinearPolicy(self.config.policy)
+        """The policy this algorithm trains (built once per run, before any task)."""
+
+    def plan(self, num_tasks: int) -> list[Stage]:
+        return one_task_after_another(num_tasks)
 
     def start_task(self, k: int, features: TaskFeatures) -> None:
         """Before training task k."""
-
-    def training_data(self, k: int, current: WindowDataset) -> WindowDataset:
-        return current
 
     def extra_loss(self, k: int) -> Callable[[], Tensor] | None:
         return None
 
     def end_task(self, k: int, data: WindowDataset) -> None:
         """After training task k (with ``eval.select="libero"``, its best evaluation already reloaded)."""
-
-    def policy_task(self, j: int) -> int:
-        return j
 
     def after_step(self) -> None:
         """After every optimiser step of the current task (PackNet re-freezes here)."""
@@ -110,7 +136,7 @@ class Algorithm:
     def fingerprint(self, j: int) -> str:
         """The policy as it acts for task j (``Policy.fingerprint`` inside ``evaluating(j)``)."""
         with self.evaluating(j):
-            return self.policy.fingerprint(self.policy_task(j))
+            return self.policy.fingerprint(j)
 
     def report(self) -> dict[str, Any]:
         """Anything worth keeping in results.json (T2S: its token usage)."""

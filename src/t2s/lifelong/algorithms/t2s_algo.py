@@ -2,14 +2,13 @@
 
 Nothing a finished task uses can change afterwards (the invariant, tested at policy
 level), so the policy needs no replay, penalty or pruning: the runner's protocol with
-``add_task`` before each task is the whole algorithm. Ablations (the paper's): ``mu``
-(the cap on shared tokens), ``guidance`` (language or task-id selection) and
-``naive_tokens`` (every task fresh tokens, nothing shared).
+``add_task`` before each task is the whole algorithm. Ablations (the paper's), as
+``--algo-option name=value``: ``mu`` (the cap on shared tokens), ``guidance`` (``language``
+or ``task_id`` selection) and ``naive_tokens`` (every task fresh tokens, nothing shared).
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -26,7 +25,7 @@ from t2s.models.policy import Policy, T2SPolicy
 
 @register("t2s")
 class T2S(Algorithm):
-    options = {"mu": None, "guidance": None, "naive_tokens": False}
+    option_defaults = {"mu": None, "guidance": None, "naive_tokens": False}
 
     def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:
         super().__init__(config, num_tasks, **options)
@@ -36,18 +35,21 @@ class T2S(Algorithm):
         self.balance: dict[int, dict[str, Any]] = {}
         self._before: list[dict[str, Tensor]] = []
 
-    def make_policy(self) -> Policy:
-        policy_config = self.config.policy
+    def configure(self, config: RunConfig) -> RunConfig:
         changes: dict[str, Any] = {}
-        if self.opts["mu"] is not None:
-            changes["mu"] = float(self.opts["mu"])
-        if self.opts["guidance"] is not None:
-            changes["guidance"] = self.opts["guidance"]
-        if self.opts["naive_tokens"]:
+        if self.options["mu"] is not None:
+            changes["mu"] = float(self.options["mu"])
+        if self.options["guidance"] is not None:
+            changes["guidance"] = str(self.options["guidance"]).replace("-", "_")  # task-id as on the paper's page
+        if self.options["naive_tokens"]:
             if changes.get("guidance") not in (None, "naive"):
-                raise T2SError("--naive-tokens replaces the token guidance; do not combine it with --guidance")
+                raise T2SError("the T2S option naive_tokens replaces the token guidance; do not combine it with "
+                               "guidance")
             changes["guidance"] = "naive"
-        return T2SPolicy(replace(policy_config, **changes), num_tasks=self.num_tasks)
+        return config.with_overrides(policy=changes) if changes else config
+
+    def make_policy(self) -> Policy:
+        return T2SPolicy(self.config.policy, num_tasks=self.num_tasks)
 
     def start_task(self, k: int, features: TaskFeatures) -> None:
         self._before = self._earlier_outputs(k)

@@ -120,7 +120,8 @@ def _resolve_backend(backend: Backend) -> Literal["torch", "onnxruntime"]:
     if backend == "auto":
         return "onnxruntime" if have_ort else "torch"
     if backend == "onnxruntime" and importlib.util.find_spec("onnxruntime") is None:
-        raise T2SError("backend 'onnxruntime' needs onnxruntime: pip install onnxruntime==1.32.0, or use backend='torch'")
+        raise T2SError("backend 'onnxruntime' needs onnxruntime: pip install onnxruntime==1.32.0, "
+                       "or use backend='torch'")
     if backend not in ("torch", "onnxruntime"):
         raise T2SError(f"unknown vision backend {backend!r}: choose 'auto', 'torch' or 'onnxruntime'")
     return backend

@@ -1,0 +1,297 @@
+"""The contract every registered algorithm keeps, checked through a real ``LifelongRun``.
+
+The simulator is replaced by a stand-in evaluator whose episodes are bits of a hash of what
+the policy outputs for the task, so an evaluation changes exactly when the policy does.
+Without rollouts every algorithm runs three tasks in seconds; an algorithm that registers
+itself gets these tests for free.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import SMALL_SUITE, SMALL_TASK, HashEvaluator, Interrupted
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import build_features
+from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
+from t2s.lifelong.config import profile
+from t2s.lifelong.results import RunResults
+from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
+from t2s.seeding import derived_seed
+
+TASKS = [SMALL_TASK] * 3  # the same demos learnt three times: three tasks' worth of protocol
+EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def data(small_demos: Path) -> Path:
+    build_features(small_demos)
+    return small_demos
+
+
+def _request(data: Path, out: Path, algo: str) -> RunRequest:
+    config = profile("smoke").with_overrides(train={"epochs": 2}, eval={"episodes": EPISODES, "every": 1},
+                                             policy={"head": "mse"})
+    return RunRequest(SMALL_SUITE, algo, TASKS, data, out, config)
+
+
+def _run(data: Path, out: Path, algo: str, evaluator: HashEvaluator | None = None) -> LifelongRun:
+    run = LifelongRun.start(_request(data, out, algo), evaluator=evaluator or HashEvaluator())
+    run.run()
+    return run
+
+
+def _outcomes(results: RunResults) -> list[tuple]:
+    return [(e.after_task, e.epoch, e.task, e.successes, e.episode_results, e.reused_from) for e in results.evaluations]
+
+
+def _tensors(state) -> dict[str, torch.Tensor]:
+    """Every tensor in a (nested) state dict, by its path."""
+    if isinstance(state, torch.Tensor):
+        return {"": state}
+    if isinstance(state, dict):
+        return {f"{k}/{path}": t for k, v in state.items() for path, t in _tensors(v).items()}
+    return {}
+
+
+def _same_state(a, b) -> bool:
+    ta, tb = _tensors(a), _tensors(b)
+    return ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+@pytest.fixture(scope="module")
+def whole_runs(data: Path, tmp_path_factory) -> dict[str, LifelongRun]:
+    """Each algorithm's uninterrupted run, made once."""
+    return {algo: _run(data, tmp_path_factory.mktemp(algo) / "whole", algo) for algo in sorted(ALGORITHMS)}
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_a_run_cut_at_any_evaluation_resumes_to_the_uninterrupted_run(data: Path, tmp_path: Path, whole_runs,
+                                                                      algo: str):
+    whole = whole_runs[algo]
+    rolled = whole.evaluator.calls
+    assert rolled >= 2
+    for cut in sorted({1, rolled // 2 + 1, rolled}):  # inside a task's epochs, mid-run, the very last row
+        out = tmp_path / f"cut{cut}"
+        with pytest.raises(Interrupted):
+            _run(data, out, algo, HashEvaluator(fail_at=cut))
+        resumed = LifelongRun.open(out, evaluator=HashEvaluator()).run()
+        assert resumed.matrix() == whole.results.matrix(), f"cut at rollout {cut}"
+        assert _outcomes(resumed) == _outcomes(whole.results)
+        last = len(whole.results.task_ids) - 1
+        assert _same_state(torch.load(checkpoint_path(out, last), weights_only=False),
+                           torch.load(checkpoint_path(whole.out, last), weights_only=False))
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_the_state_dict_round_trip_gives_the_same_policy_for_every_task(whole_runs, tmp_path: Path, algo: str):
+    run = whole_runs[algo]
+    torch.save(run.algo.state_dict(), tmp_path / "state.pt")
+    again = algorithm_class(algo)(run.config, len(TASKS))
+    again.load_state_dict(torch.load(tmp_path / "state.pt", weights_only=False))
+    assert _same_state(again.state_dict(), run.algo.state_dict())
+    assert [again.fingerprint(j) for j in range(len(TASKS))] == [run.algo.fingerprint(j) for j in range(len(TASKS))]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_evaluating_a_task_leaves_the_weights_as_they_were(whole_runs, algo: str):
+    run = whole_runs[algo]
+    before = {k: v.clone() for k, v in _tensors(run.algo.state_dict()).items()}
+    for j in range(len(TASKS)):
+        with run.algo.evaluating(j):
+            pass
+        run.algo.fingerprint(j)
+    assert _same_state(before, _tensors(run.algo.state_dict()))
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_the_extra_loss_is_finite_and_the_run_records_its_cost(whole_runs, algo: str):
+    run = whole_runs[algo]
+    term = run.algo.extra_loss(len(TASKS))
+    if term is not None:
+        value = term()
+        assert value.dim() == 0 and torch.isfinite(value)
+    results = run.results
+    assert len(results.train) == len(run.plan)
+    assert all(epoch["seconds"] > 0 and epoch["samples"] > 0 for stage in results.train for epoch in stage)
+    # Every task is in the last row: lifelong algorithms' matrices are full, multitask's one row.
+    assert 0.0 <= results.final_success() <= 1.0 and results.joint == (len(run.plan) == 1)
+
+
+def test_an_option_that_sets_a_config_field_is_in_the_stored_config(data: Path, tmp_path: Path):
+    from dataclasses import replace
+
+    from t2s import T2SError
+
+    request = replace(_request(data, tmp_path / "run", "t2s"), task_ids=[SMALL_TASK], algo_options={"mu": 0.5})
+    run = LifelongRun.start(request, evaluator=HashEvaluator())
+    run.run()
+    stored = RunResults.load(tmp_path / "run")
+    assert stored.config["policy"]["mu"] == 0.5 == run.algo.policy.config.mu and stored.algo_options == {"mu": 0.5}
+    again = LifelongRun.start_or_continue(request)  # the same request continues it (nothing left to do)
+    assert again.results.finished_tasks == 1
+    with pytest.raises(T2SError, match=r"algo options: \{'mu': 0.9\} → \{'mu': 0.5\}.*policy.mu: 0.9 → 0.5"):
+        LifelongRun.start_or_continue(replace(request, algo_options={"mu": 0.9}))
+
+
+# -- the baselines as LIBERO's (libero/lifelong/algos/er.py, ewc.py, packnet.py) ----------
+
+
+def _short_run(data: Path, out: Path, algo: str, tasks: int = 2, options: dict | None = None,
+               **sections: dict) -> LifelongRun:
+    """A run of the first ``tasks`` tasks with these algorithm options and config overrides."""
+    req = _request(data, out, algo)
+    config = req.config.with_overrides(**sections) if sections else req.config
+    req = replace(req, task_ids=TASKS[:tasks], algo_options=options or {}, config=config)
+    run = LifelongRun.start(req, evaluator=HashEvaluator())
+    run.run()
+    return run
+
+
+def _windows(run: LifelongRun, k: int) -> WindowDataset:
+    """Task k's training windows, as the run builds them."""
+    return WindowDataset({k: run.features[k]}, run.config.policy.history, run.config.policy.chunk)
+
+
+def test_ewc_penalty_is_lambda_times_the_fisher_weighted_squared_distance_without_a_half(data: Path,
+                                                                                         tmp_path: Path):
+    run = _short_run(data, tmp_path / "run", "ewc")
+    algo = run.algo
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # away from the anchor, where the penalty is zero
+        for p in algo.policy.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=generator))
+    params = dict(algo.policy.named_parameters())
+    assert set(algo.fisher) == set(algo.anchor) == set(params)
+    by_hand = sum(float((algo.fisher[n].double() * (params[n].detach().double() - algo.anchor[n].double()) ** 2).sum())
+                  for n in algo.fisher)
+    assert by_hand > 0
+    term = algo.extra_loss(len(run.results.task_ids))
+    assert float(term().detach()) == pytest.approx(algo.options["lam"] * by_hand, rel=1e-4)
+    assert algo.options["lam"] == 5e4 and algo.options["gamma"] == 0.9 and "fisher_batches" not in algo.options
+
+
+def test_ewc_fisher_is_one_full_pass_over_the_task_folded_online(data: Path, tmp_path: Path):
+    run = _short_run(data, tmp_path / "run", "ewc")
+    config = run.config
+
+    def full_pass(k: int) -> tuple[dict[str, torch.Tensor], dict]:
+        """Task k's Fisher recomputed from its checkpoint: every window once, in the seeded order."""
+        state = torch.load(checkpoint_path(run.out, k), weights_only=False)
+        algo = algorithm_class("ewc")(config, len(run.results.task_ids))
+        algo.load_state_dict(state)
+        policy, windows = algo.policy, _windows(run, k)
+        params = dict(policy.named_parameters())
+        total = {n: torch.zeros_like(p) for n, p in params.items()}
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, k, 11]))
+        batches = seen = 0
+        policy.train()
+        torch.manual_seed(derived_seed(config.seed, k, 11))  # no noise or dropout in this profile: no draws
+        for batch in windows.batches(config.train.batch_size, rng):
+            policy.zero_grad(set_to_none=True)
+            policy.loss(batch, k).backward()
+            for n, p in params.items():
+                total[n] += p.grad ** 2
+            batches, seen = batches + 1, seen + len(batch["task"])
+        assert seen == len(windows) and batches == math.ceil(len(windows) / config.train.batch_size)
+        return {n: t / batches for n, t in total.items()}, state
+
+    first, state0 = full_pass(0)
+    assert set(state0["fisher"]) == set(first)
+    for n, f in first.items():
+        torch.testing.assert_close(state0["fisher"][n], f, rtol=1e-5, atol=1e-12)
+    assert any(float(f.abs().sum()) > 0 for f in first.values())
+    second, _ = full_pass(1)
+    params = dict(run.algo.policy.named_parameters())
+    for n in first:  # F ← γ·F + F_k, and θ* the weights task 1 ended with
+        torch.testing.assert_close(run.algo.fisher[n], 0.9 * state0["fisher"][n] + second[n], rtol=1e-5, atol=1e-12)
+        assert torch.equal(run.algo.anchor[n], params[n].detach())
+
+
+def test_packnet_keeps_vectors_at_their_initial_values_and_retrains_as_long_as_a_task_trains(
+        data: Path, tmp_path: Path, monkeypatch):
+    from t2s.lifelong.algorithms import packnet
+
+    real, retrained = packnet.train_task, []
+
+    def counting(policy, task, windows, config, rng, **hooks):
+        steps, after_step = [], hooks["after_step"]
+
+        def step() -> None:
+            steps.append(1)
+            after_step()
+
+        history = real(policy, task, windows, config, rng, **{**hooks, "after_step": step})
+        retrained.append((task, len(history), len(steps), len(windows)))
+        return history
+
+    monkeypatch.setattr(packnet, "train_task", counting)  # the runner's own training calls stay unseen
+    run = _short_run(data, tmp_path / "run", "packnet", tasks=3)
+    epochs, batch_size = run.config.train.epochs, run.config.train.batch_size
+    assert [task for task, *_ in retrained] == [0, 1, 2]
+    for _, ran, steps, windows in retrained:
+        assert ran == epochs and steps == epochs * math.ceil(windows / batch_size)
+
+    init = dict(algorithm_class("packnet")(run.config, 3).policy.named_parameters())  # the seeded init
+    trained = dict(run.algo.policy.named_parameters())
+    vectors = [n for n, p in trained.items() if p.dim() < 2]
+    assert vectors and any("bias" in n for n in vectors)
+    for n in vectors:
+        assert torch.equal(trained[n], init[n]), n
+    assert any(not torch.equal(trained[n], init[n]) for n in trained if n not in vectors)  # the weights learnt
+
+
+def test_packnet_releases_the_prune_fraction_of_a_tasks_entries_by_magnitude_rank():
+    algo = algorithm_class("packnet")(profile("smoke"), 2)
+    algo.start_task(0, None)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in algo.packed.values():  # distinct magnitudes: no ties at the cut
+            p.copy_((torch.randperm(p.numel(), generator=generator).reshape(p.shape) + 1.0) / p.numel())
+    before = {n: p.detach().clone() for n, p in algo.packed.items()}
+    algo.prune(0)
+    for n, p in algo.packed.items():
+        released = round(0.75 * p.numel())  # LIBERO: kthvalue(round(prune_perc · n)), then ≤ the cut
+        assert int((algo.owner[n] == -1).sum()) == released
+        kept = before[n][algo.owner[n] == 0]
+        assert float(kept.abs().min()) > float(before[n][algo.owner[n] == -1].abs().max())
+        assert torch.equal(p[algo.owner[n] == -1], torch.zeros(released))
+
+
+@pytest.mark.parametrize("memory", ["first", "random"])
+def test_er_keeps_the_first_or_a_seeded_random_n_memories_windows_of_each_task(data: Path, tmp_path: Path,
+                                                                                memory: str):
+    run = _short_run(data, tmp_path / "run", "er", options={"n_memories": 5, "memory": memory})
+    assert sorted(run.algo.kept) == [0, 1]
+    for k in range(2):
+        own = _windows(run, k).index
+        if memory == "first":  # LIBERO's truncated dataset: the first windows of the first demo
+            start = run.features[k].episode_starts[0]
+            assert np.array_equal(run.algo.kept[k][:, 1], start + np.arange(5))
+            expected = own[:5]
+        else:
+            order = np.random.default_rng(np.random.SeedSequence([run.config.seed, k])).permutation(len(own))
+            expected = own[order[:5]]
+        assert np.array_equal(run.algo.kept[k], expected) and np.all(run.algo.kept[k][:, 0] == k)
+
+
+def test_er_replay_batches_get_the_training_input_noise(data: Path, tmp_path: Path):
+    run = _short_run(data, tmp_path / "run", "er", options={"n_memories": 5})
+
+    def replay_loss(feature_noise: float) -> float:
+        config = run.config.with_overrides(train={"feature_noise": feature_noise})
+        algo = algorithm_class("er")(config, 2, **run.results.algo_options)
+        algo.load_state_dict(run.algo.state_dict())
+        algo.features = run.features
+        torch.manual_seed(0)
+        return float(algo.extra_loss(1)().detach())  # the same replay batch each time: task 1's stream
+
+    clean = replay_loss(0.0)
+    assert replay_loss(0.0) == clean
+    assert replay_loss(0.5) != pytest.approx(clean, rel=1e-6)
