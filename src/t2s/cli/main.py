@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
-from t2s.cli import demos, envs, experts, features, metrics, report, reproduce, run, train
+from t2s.cli import demos, envs, experts, features, metrics, report, reproduce, run, sweep, train
 
 app = typer.Typer(
     help="T2S: lifelong robot imitation learning on LIBERO.",
@@ -25,6 +25,7 @@ app.add_typer(envs.app, name="envs")
 app.add_typer(experts.app, name="experts")
 app.add_typer(demos.app, name="demos")
 app.add_typer(features.app, name="features")
+app.add_typer(sweep.app, name="sweep")
 app.command("train")(train.train)
 app.command("eval")(train.evaluate)
 app.command("metrics")(metrics.metrics)

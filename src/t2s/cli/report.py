@@ -11,12 +11,28 @@ console = Console()
 
 
 def report(
-    runs: list[Path] = typer.Argument(..., help="Run directories (results.json inside)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Directory for report.md and the PNGs."),
+    runs: list[Path] = typer.Argument(..., help="Run directories (results.json inside), or sweep directories "
+                                      "(their finished cells)."),
+    out: Path = typer.Option(None, "--out", "-o", help="Directory for report.md and the PNGs "
+                             "(default: SWEEP/report for one sweep)."),
 ) -> None:
     """Write report.md (FWT / NBT / AUC per suite and algorithm, under every diagonal reading),
     report.json (every run's record) and the plots."""
+    from t2s import T2SError
+    from t2s.lifelong.sweep import SPEC_FILE, finished_runs, load_spec
     from t2s.report import write_report
 
-    path = write_report(runs, out)
+    sweeps = [path for path in runs if (path / SPEC_FILE).is_file()]
+    expanded = [run for path in runs for run in (finished_runs(path) if path in sweeps else [path])]
+    for path in sweeps:
+        left = len(load_spec(path).cells()) - len(finished_runs(path))
+        if left:
+            console.print(f"{path}: {left} cell(s) not finished are left out (`t2s sweep status {path}`)")
+    if not expanded:
+        raise T2SError("no finished run to report: finish the sweep's cells first (`t2s sweep status DIR`)")
+    if out is None:
+        if len(sweeps) != 1 or len(runs) != 1:
+            raise T2SError("give --out (the default, SWEEP/report, is for a report of one sweep)")
+        out = sweeps[0] / "report"
+    path = write_report(expanded, out)
     console.print(f"report written to {path}")

@@ -45,23 +45,22 @@ def reproduce(
 ) -> None:
     """Demos → features → lifelong run → report, for one suite and algorithm."""
     from t2s.cli.features import print_table
-    from t2s.data.features import build_features, open_features
-    from t2s.data.generate import DatasetSpec, GenerateRequest, generate
+    from t2s.data.prepare import DataRecipe, make_demos, make_features
     from t2s.envs.suites import check_suite
     from t2s.lifelong.runner import LifelongRun, RunRequest
     from t2s.report import write_report
 
     check_suite(suite)
     order = task_order(suite, tasks, "default", 0)
-    data = data or Path("data/demos" + (f"_action_noise{action_noise:g}" if action_noise else "")) / suite
+    recipe = DataRecipe(demos_per_task, data_seed, image_size, action_noise, workers)
+    data = data or recipe.default_dir(suite)
     out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
     config = run_config(profile, seed, overrides)
     stages = _Stages()
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
-        spec = DatasetSpec(image_size=image_size, seed=data_seed, action_noise=action_noise)
-        generate(GenerateRequest(suite, order, demos_per_task, data, spec, workers=workers))
+        make_demos(suite, order, recipe, data)
     with stages("2/4 features"):
-        print_table([open_features(p) for p, _ in build_features(data)], "")
+        print_table(make_features(data), "")
     with stages(f"3/4 {algo} run in {out}"):
         request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
         results = LifelongRun.start_or_continue(request, progress_events()).run()

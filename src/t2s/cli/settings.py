@@ -1,4 +1,5 @@
-"""``name=value`` settings on the command line: ``--set section.field=value`` and ``--algo-option name=value``.
+"""``name=value`` settings on the command line: ``--set section.field=value``, ``--algo-option
+name=value`` and ``--grid name=v1,v2``.
 
 Both take a JSON value where one parses (numbers, booleans, null, lists) and the plain
 string otherwise, so ``--set policy.head=mse`` needs no quotes.
@@ -14,19 +15,37 @@ from t2s import T2SError
 SECTIONS = ("policy", "train", "eval")
 
 
+def parse_value(raw: str) -> Any:
+    """JSON where it parses (numbers, booleans, null, lists), else the plain string."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+def split_assignment(item: str, flag: str, example: str) -> tuple[str, str]:
+    """``name=raw`` as (name, raw); ``flag`` and ``example`` go into the error."""
+    name, sep, raw = item.partition("=")
+    if not sep or not name:
+        raise T2SError(f"{flag} {item!r}: write {example}")
+    return name, raw
+
+
 def parse_assignments(items: list[str] | None, flag: str, example: str) -> list[tuple[str, Any]]:
-    """``name=value`` strings as (name, value) pairs; ``flag`` and ``example`` go into the error."""
-    pairs = []
+    """``name=value`` strings as (name, value) pairs."""
+    return [(name, parse_value(raw)) for name, raw in (split_assignment(i, flag, example) for i in items or [])]
+
+
+def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
+    """``--grid name=v1,v2`` strings as {name: [v1, v2]} (e.g. ``mu=0.5,0.9``)."""
+    grid = {}
     for item in items or []:
-        name, sep, raw = item.partition("=")
-        if not sep or not name:
-            raise T2SError(f"{flag} {item!r}: write {example}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        pairs.append((name, value))
-    return pairs
+        name, raw = split_assignment(item, "--grid", "name=value1,value2 (e.g. --grid mu=0.5,0.9)")
+        values = [parse_value(v.strip()) for v in raw.split(",") if v.strip()]
+        if not values:
+            raise T2SError(f"--grid {item!r}: give at least one value")
+        grid[name] = values
+    return grid
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, dict[str, Any]]:

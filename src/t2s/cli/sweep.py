@@ -1,0 +1,107 @@
+"""`t2s sweep`: a grid of lifelong runs in one directory, resumable cell by cell; `t2s sweep status`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from t2s import T2SError
+
+console = Console()
+app = typer.Typer(help="A grid of lifelong runs (suites × algorithms × seeds × options), resumable.")
+
+
+def _split(text: str, flag: str) -> list[str]:
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    if not items:
+        raise T2SError(f"{flag} is empty: give a comma-separated list")
+    return items
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(s) for s in _split(text, "--seeds")]
+    except ValueError:
+        raise T2SError(f"--seeds {text!r}: give whole numbers, e.g. --seeds 0,1,2") from None
+
+
+@app.callback(invoke_without_command=True)
+def sweep(
+    ctx: typer.Context,
+    suites: str = typer.Option(None, "--suites", help="Comma-separated suites, e.g. libero_goal,libero_object."),
+    algos: str = typer.Option(None, "--algos", help="Comma-separated algorithms, e.g. t2s,sequential,er."),
+    seeds: str = typer.Option("0", "--seeds", help="Comma-separated run seeds."),
+    grid: list[str] = typer.Option(None, "--grid", help="An option's values, name=v1,v2 (e.g. mu=0.5,0.9); "
+                                   "cells only for algorithms that take it."),
+    profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
+    tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids of every suite (default: all)."),
+    overrides: list[str] = typer.Option(None, "--set", help="A setting of every cell: section.field=value."),
+    out: Path = typer.Option(None, "--out", "-o", help="The sweep directory."),
+    max_parallel: int = typer.Option(1, "--max-parallel", help="Cells run at once (each its own process)."),
+    data_root: Path = typer.Option(None, "--data-root", help="Demos of suite S in ROOT/S (default: "
+                                   "data/demos_action_noise<STD>, as t2s reproduce)."),
+    demos_per_task: int = typer.Option(50, "--demos-per-task", "-n", help="Demos generated per task."),
+    data_seed: int = typer.Option(0, "--data-seed", help="Seed of the generated demos."),
+    image_size: int = typer.Option(128, "--image-size", help="Camera images are N×N (LIBERO: 128)."),
+    action_noise: float = typer.Option(0.1, "--action-noise", min=0.0, help="DART demos; 0: plain expert demos."),
+) -> None:
+    """Make each suite's demos and features once, then run every cell not finished yet."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from t2s.cli.run import task_order
+    from t2s.cli.settings import parse_grid, parse_overrides
+    from t2s.data.prepare import DataRecipe, prepare_suite
+    from t2s.envs.suites import check_suite
+    from t2s.lifelong.config import profile as named_profile
+    from t2s.lifelong.sweep import SweepSpec, open_sweep, run_cells
+
+    if suites is None or algos is None or out is None:
+        raise T2SError("give --suites, --algos and --out (or `t2s sweep status DIR`)")
+    suite_list = [check_suite(s) for s in _split(suites, "--suites")]
+    named_profile(profile).with_overrides(**parse_overrides(overrides))  # bad settings fail before any work
+    recipe = DataRecipe(demos_per_task, data_seed, image_size, action_noise)
+    data = {s: str((data_root / s) if data_root else recipe.default_dir(s)) for s in suite_list}
+    spec = SweepSpec(suites=suite_list, algos=_split(algos, "--algos"),
+                     seeds=_seeds(seeds), profile=profile, grid=parse_grid(grid),
+                     tasks=tasks, overrides=list(overrides or []), data=data)
+    spec = open_sweep(out, spec)
+    for suite in spec.suites:
+        console.rule(f"{suite}: demos and features in {spec.data[suite]}")
+        prepare_suite(suite, task_order(suite, tasks, "default", 0), recipe, Path(spec.data[suite]))
+    cells = spec.cells()
+    console.rule(f"{len(cells)} cells in {out}")
+
+    def done(status) -> None:
+        what = status.reason if status.state == "failed" else f"{status.finished_tasks}/{status.tasks} tasks"
+        console.print(f"{status.cell.name}: {status.state} ({what})", highlight=False)
+
+    statuses = run_cells(spec, out, max_parallel, done)
+    print_status(statuses)
+    failed = [s for s in statuses if s.state == "failed"]
+    if failed:
+        raise T2SError(f"{len(failed)} of {len(statuses)} cells failed (reasons above, each cell's log.txt beside "
+                       f"its run); fix the cause and rerun the same command: finished cells are skipped")
+
+
+@app.command()
+def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
+    """Every cell: done, running, failed (with the reason), partial or pending, and its progress."""
+    from t2s.lifelong.sweep import cell_status, load_spec
+
+    print_status([cell_status(out, cell) for cell in load_spec(out).cells()])
+
+
+def print_status(statuses) -> None:
+    table = Table(title="sweep cells")
+    for column in ("cell", "state", "tasks done", "evaluations", "reason"):
+        table.add_column(column)
+    for s in statuses:
+        table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", str(s.evaluations),
+                      s.reason)
+    console.print(table)
+    counts = {state: sum(s.state == state for s in statuses) for state in ("done", "running", "failed", "partial",
+                                                                           "pending")}
+    console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n))

@@ -1,0 +1,63 @@
+"""`t2s sweep`: a grid of real runs in one directory, cell by cell, resumable, with a status and a report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
+from t2s.lifelong.results import RunResults
+
+SMOKE = ["--profile", "smoke", "--tasks", str(SMALL_TASK), "--set", "train.epochs=1", "--set", "eval.episodes=1",
+         "--set", "eval.max_steps=3", "--set", "eval.workers=1", "--image-size", str(SMALL_SIZE),
+         "--demos-per-task", "2", "--action-noise", "0"]
+
+
+@pytest.fixture
+def data_root(small_demos: Path, tmp_path: Path) -> Path:
+    """The small demos as the root of a sweep's data: ROOT/<suite> (the sweep finds them complete)."""
+    root = tmp_path / "data"
+    shutil.copytree(small_demos, root / SMALL_SUITE)
+    return root
+
+
+@pytest.mark.slow
+def test_a_sweep_runs_every_cell_once_skips_finished_ones_and_reports_them(cli, data_root: Path, tmp_path: Path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--suites", SMALL_SUITE, "--algos", "sequential,t2s,packnet", "--grid", "mu=0.5,0.9",
+            "--grid", "prune=2", "--data-root", str(data_root), "--out", str(out), "--max-parallel", "2", *SMOKE]
+    first = cli(*args)
+    # packnet's prune=2 is refused by PackNet: that cell fails with the reason, the others run.
+    assert first.returncode == 2 and "1 of 4 cells failed" in first.stderr
+    cells = {"sequential/seed0", "t2s_mu-0.5/seed0", "t2s_mu-0.9/seed0", "packnet_prune-2/seed0"}
+    assert {p.relative_to(out / SMALL_SUITE).as_posix() for p in (out / SMALL_SUITE).glob("*/seed*")} == cells
+    mu = RunResults.load(out / SMALL_SUITE / "t2s_mu-0.5" / "seed0")
+    assert mu.finished_tasks == 1 and mu.algo_options == {"mu": 0.5} and mu.config["policy"]["mu"] == 0.5
+    failed = json.loads((out / SMALL_SUITE / "packnet_prune-2" / "seed0" / "failed.json").read_text())
+    assert "prune must be in [0, 1]" in failed["reason"]
+
+    status = cli("sweep", "status", str(out))
+    assert status.returncode == 0 and "3 done, 1 failed" in status.stdout and "prune must be in" in status.stdout
+
+    before = {c: (out / SMALL_SUITE / c / "results.json").read_text() for c in cells - {"packnet_prune-2/seed0"}}
+    again = cli(*args)  # finished cells are skipped: their results are as they were
+    assert again.returncode == 2
+    assert {c: (out / SMALL_SUITE / c / "results.json").read_text() for c in before} == before
+    other = cli(*args, "--seeds", "1")  # another spec into the same --out
+    assert other.returncode == 2 and "other settings" in other.stderr and "seeds" in other.stderr
+
+    report = cli("report", str(out))
+    assert report.returncode == 0, report.stderr
+    assert "1 cell(s) not finished are left out" in report.stdout
+    text = (out / "report" / "report.md").read_text()
+    assert "| t2s (mu=0.5) |" in text and "| t2s (mu=0.9) |" in text and "| sequential |" in text
+
+
+def test_a_grid_no_algorithm_takes_is_a_clear_error(cli, tmp_path: Path):
+    refused = cli("sweep", "--suites", SMALL_SUITE, "--algos", "sequential", "--grid", "mu=0.5",
+                  "--out", str(tmp_path / "sweep"))
+    assert refused.returncode == 2 and "no algorithm of --algos sequential takes" in refused.stderr
+    assert not (tmp_path / "sweep").exists()
