@@ -61,3 +61,17 @@ def test_a_grid_no_algorithm_takes_is_a_clear_error(cli, tmp_path: Path):
                   "--out", str(tmp_path / "sweep"))
     assert refused.returncode == 2 and "no algorithm of --algos sequential takes" in refused.stderr
     assert not (tmp_path / "sweep").exists()
+
+
+def test_each_task_makes_one_one_task_run_per_task_and_a_grid_only_where_it_applies(tmp_path: Path):
+    from t2s.lifelong.sweep import SweepSpec, cell_command
+
+    spec = SweepSpec(suites=[SMALL_SUITE], algos=["t2s", "sequential"], seeds=[0, 1], profile="laptop",
+                     grid={"mu": [0.5, 0.9]}, tasks="8,9", each_task=True, data={SMALL_SUITE: "data"})
+    names = [c.name for c in spec.cells()]
+    assert len(names) == len(set(names)) == 2 * (2 + 1) * 2  # tasks × (t2s × 2 mu + sequential) × seeds
+    assert f"{SMALL_SUITE}/task9/t2s_mu-0.5/seed1" in names and f"{SMALL_SUITE}/task8/sequential/seed0" in names
+    cell = next(c for c in spec.cells() if c.name == f"{SMALL_SUITE}/task9/t2s_mu-0.5/seed1")
+    command = cell_command(spec, cell, tmp_path)
+    assert command[command.index("--tasks") + 1] == "9" and command[command.index("--seed") + 1] == "1"
+    assert command[command.index("--algo-option") + 1] == "mu=0.5"

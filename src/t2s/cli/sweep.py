@@ -38,6 +38,8 @@ def sweep(
                                    "cells only for algorithms that take it."),
     profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
     tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids of every suite (default: all)."),
+    each_task: bool = typer.Option(False, "--each-task", help="One one-task run per task id (single-task "
+                                   "success task by task) instead of one lifelong run over them."),
     overrides: list[str] = typer.Option(None, "--set", help="A setting of every cell: section.field=value."),
     out: Path = typer.Option(None, "--out", "-o", help="The sweep directory."),
     max_parallel: int = typer.Option(1, "--max-parallel", help="Cells run at once (each its own process)."),
@@ -66,7 +68,7 @@ def sweep(
     data = {s: str((data_root / s) if data_root else recipe.default_dir(s)) for s in suite_list}
     spec = SweepSpec(suites=suite_list, algos=_split(algos, "--algos"),
                      seeds=_seeds(seeds), profile=profile, grid=parse_grid(grid),
-                     tasks=tasks, overrides=list(overrides or []), data=data)
+                     tasks=tasks, each_task=each_task, overrides=list(overrides or []), data=data)
     spec = open_sweep(out, spec)
     for suite in spec.suites:
         console.rule(f"{suite}: demos and features in {spec.data[suite]}")

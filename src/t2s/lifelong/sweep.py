@@ -11,8 +11,9 @@ Each suite's demos and features are made once (``t2s.data.prepare``) and shared 
 cells. A cell runs as its own ``t2s run`` process (``--resume`` when it has begun), so a
 crash in one cell fails that cell alone, with its reason kept in ``failed.json``, and the
 others go on; rerunning the sweep continues every unfinished cell and skips finished ones.
-``--grid name=v1,v2`` adds cells only for algorithms that take option ``name``. A cell is
-running when its run directory's lock is held (``t2s.files.directory_lock``).
+``--grid name=v1,v2`` adds cells only for algorithms that take option ``name``;
+``--each-task`` makes one one-task run per task id (single-task success, task by task). A
+cell is running when its run directory's lock is held (``t2s.files.directory_lock``).
 """
 
 from __future__ import annotations
@@ -42,12 +43,14 @@ class Cell:
     algo: str
     seed: int
     options: dict[str, Any] = field(default_factory=dict)
+    task: int | None = None  # a one-task run of this task id (``--each-task``); None: the spec's tasks
 
     @property
     def name(self) -> str:
-        """``<suite>/<algo>[_<option>-<value>…]/seed<S>``: the cell's directory under the sweep."""
+        """``<suite>[/task<K>]/<algo>[_<option>-<value>…]/seed<S>``: the cell's directory under the sweep."""
         opts = "".join(f"_{k}-{v}" for k, v in sorted(self.options.items()))
-        return f"{self.suite}/{self.algo}{opts}/seed{self.seed}"
+        task = "" if self.task is None else f"/task{self.task}"
+        return f"{self.suite}{task}/{self.algo}{opts}/seed{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -60,17 +63,23 @@ class SweepSpec:
     profile: str
     grid: dict[str, list[Any]] = field(default_factory=dict)
     tasks: str | None = None  # every suite's task ids (default: all)
+    each_task: bool = False  # one one-task run per task id instead of one run over all of them
     overrides: list[str] = field(default_factory=list)  # --set for every cell
     data: dict[str, str] = field(default_factory=dict)  # suite -> its demo directory
 
     def cells(self) -> list[Cell]:
         """Suite by suite, algorithm by algorithm, each option combination, seed by seed."""
+        from t2s.envs.suites import parse_task_ids
+
         cells = []
-        for suite, algo in itertools.product(self.suites, self.algos):
-            takes = algorithm_class(algo).option_defaults
-            axes = {name: values for name, values in self.grid.items() if name in takes}
-            for combo in itertools.product(*axes.values()):
-                cells += [Cell(suite, algo, seed, dict(zip(axes, combo, strict=True))) for seed in self.seeds]
+        for suite in self.suites:
+            tasks = parse_task_ids(suite, self.tasks) if self.each_task else [None]
+            for task, algo in itertools.product(tasks, self.algos):
+                takes = algorithm_class(algo).option_defaults
+                axes = {name: values for name, values in self.grid.items() if name in takes}
+                for combo in itertools.product(*axes.values()):
+                    options = dict(zip(axes, combo, strict=True))
+                    cells += [Cell(suite, algo, seed, options, task) for seed in self.seeds]
         return cells
 
     def check(self) -> None:
@@ -116,7 +125,8 @@ def cell_command(spec: SweepSpec, cell: Cell, out: Path) -> list[str]:
         return [*command, "--resume", str(run_dir)]
     command += ["--suite", cell.suite, "--algo", cell.algo, "--profile", spec.profile, "--seed", str(cell.seed),
                 "--data", spec.data[cell.suite], "--out", str(run_dir)]
-    command += ["--tasks", spec.tasks] if spec.tasks else []
+    tasks = spec.tasks if cell.task is None else str(cell.task)
+    command += ["--tasks", tasks] if tasks else []
     command += [arg for item in spec.overrides for arg in ("--set", item)]
     command += [arg for k, v in sorted(cell.options.items()) for arg in ("--algo-option", f"{k}={json.dumps(v)}")]
     return command
