@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from t2s.data.generate import DatasetSpec, GenerateRequest, episode_seed, generate
+from t2s.data.generate import DatasetSpec, GenerateRequest, generate
 from t2s.data.hdf5 import write_demo_file
 from t2s.data.libero_schema import file_meta, render_demo
 from t2s.envs.experts import rollout_expert
@@ -39,6 +39,7 @@ from t2s.envs.render_profiles import RENDER_PROFILES
 from t2s.envs.suites import parse_task_ids
 from t2s.files import atomic_path, write_text
 from t2s.provenance import provenance
+from t2s.seeding import demo_attempt_seed
 
 SIZE = 128
 SUITE_DEMOS = 10 * 50
@@ -61,7 +62,7 @@ def part_a(suite: str, task_ids: list[int], demos: int, tmp: Path) -> dict:
         builds["no_cameras"].append(build)
         episodes[task_id] = []
         for k in range(demos):
-            ep, seconds = timed(rollout_expert, env, episode_seed(0, task_id, k))
+            ep, seconds = timed(rollout_expert, env, demo_attempt_seed(0, task_id, k))
             stage1.append(seconds)
             replays.append(replay_seconds(env, ep))
             if ep.success:

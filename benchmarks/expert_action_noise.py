@@ -17,9 +17,9 @@ import argparse
 import numpy as np
 
 from t2s.envs.experts import rollout_expert
-from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.scene import Scene
 from t2s.envs.libero_env import make_env
+from t2s.seeding import demo_attempt_seed
 
 
 def grip_path(env, states: np.ndarray) -> np.ndarray:
@@ -41,12 +41,12 @@ def main() -> None:
     print("| std | success | length vs clean | mean stray (mm) | max stray (mm) |")
     print("|---|---|---|---|---|")
     with make_env(args.suite, args.task, cameras=False) as env:
-        clean = [rollout_expert(env, seed=episode_seed(0, args.task, k)) for k in range(args.seeds)]
+        clean = [rollout_expert(env, seed=demo_attempt_seed(0, args.task, k)) for k in range(args.seeds)]
         clean_paths = [grip_path(env, ep.states) for ep in clean]
         for std in args.stds:
             wins, ratios, means, maxes = 0, [], [], []
             for k, (ref, ref_path) in enumerate(zip(clean, clean_paths)):
-                ep = rollout_expert(env, seed=episode_seed(0, args.task, k), action_noise=std)
+                ep = rollout_expert(env, seed=demo_attempt_seed(0, args.task, k), action_noise=std)
                 stray = np.linalg.norm(grip_path(env, ep.states)[:, None] - ref_path[None], axis=2).min(axis=1)
                 wins += ep.success
                 ratios.append(ep.num_steps / ref.num_steps)

@@ -23,7 +23,7 @@ from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RunResults
 from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
-from t2s.seeding import derived_seed
+from t2s.seeding import stream_rng, stream_seed
 
 TASKS = [SMALL_TASK] * 3  # the same demos learnt three times: three tasks' worth of protocol
 EPISODES = 4
@@ -189,10 +189,10 @@ def test_ewc_fisher_is_one_full_pass_over_the_task_folded_online(data: Path, tmp
         policy, windows = algo.policy, _windows(run, k)
         params = dict(policy.named_parameters())
         total = {n: torch.zeros_like(p) for n, p in params.items()}
-        rng = np.random.default_rng(np.random.SeedSequence([config.seed, k, 11]))
+        rng = stream_rng(config.seed, "ewc.fisher", k)
         batches = seen = 0
         policy.train()
-        torch.manual_seed(derived_seed(config.seed, k, 11))  # no noise or dropout in this profile: no draws
+        torch.manual_seed(stream_seed(config.seed, "ewc.fisher", k))  # no noise or dropout in this profile: no draws
         for batch in windows.batches(config.train.batch_size, rng):
             policy.zero_grad(set_to_none=True)
             policy.loss(batch, k).backward()
@@ -276,7 +276,7 @@ def test_er_keeps_the_first_or_a_seeded_random_n_memories_windows_of_each_task(d
             assert np.array_equal(run.algo.kept[k][:, 1], start + np.arange(5))
             expected = own[:5]
         else:
-            order = np.random.default_rng(np.random.SeedSequence([run.config.seed, k])).permutation(len(own))
+            order = stream_rng(run.config.seed, "er.memory", k).permutation(len(own))
             expected = own[order[:5]]
         assert np.array_equal(run.algo.kept[k], expected) and np.all(run.algo.kept[k][:, 0] == k)
 

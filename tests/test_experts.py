@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from t2s.envs.experts import ARM_DIMS, make_expert, rollout_expert, sample_placement, settle
-from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.pick_place import pick_place_goal
 from t2s.envs.experts.scene import Scene
 from t2s.envs.libero_env import EnvConfig, make_env
+from t2s.seeding import demo_attempt_seed
 
 PICK_PLACE_CASES = [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8)]
 
@@ -20,7 +20,7 @@ PICK_PLACE_CASES = [("libero_object", 0), ("libero_spatial", 0), ("libero_goal",
 def test_pick_place_expert_succeeds(suite: str, task_id: int) -> None:
     with make_env(suite, task_id, cameras=False) as env:
         for e in range(2):
-            ep = rollout_expert(env, seed=episode_seed(7, task_id, e), max_steps=400)
+            ep = rollout_expert(env, seed=demo_attempt_seed(7, task_id, e), max_steps=400)
             assert ep.success, ep.failure_reason
             assert env.success()
             assert ep.states.shape == (ep.num_steps, env.get_state().shape[0])
@@ -144,6 +144,6 @@ def test_bench_rejects_bad_tasks(cli) -> None:
 
 
 def test_episode_seeds_are_distinct() -> None:
-    seeds = {episode_seed(0, t, e) for t in range(10) for e in range(50)}
+    seeds = {demo_attempt_seed(0, t, e) for t in range(10) for e in range(50)}
     assert len(seeds) == 500
-    assert episode_seed(0, 1, 2) == episode_seed(0, 1, 2)
+    assert demo_attempt_seed(0, 1, 2) == demo_attempt_seed(0, 1, 2)

@@ -8,9 +8,9 @@ import pytest
 from t2s import T2SError
 from t2s.envs.experts import make_expert, rollout_expert
 from t2s.envs.experts.articulated import articulated_script, find_drawer
-from t2s.envs.experts.bench import episode_seed
 from t2s.envs.experts.scene import Scene
 from t2s.envs.libero_env import make_env
+from t2s.seeding import demo_attempt_seed
 
 #: task id -> the skill its BDDL goal must select (the expert's name starts with it)
 ARTICULATED_TASKS = {
@@ -27,7 +27,7 @@ def test_articulated_expert_succeeds(task_id: int) -> None:
     with make_env("libero_goal", task_id, cameras=False) as env:
         assert make_expert(env).name == ARTICULATED_TASKS[task_id]
         for e in range(2):
-            ep = rollout_expert(env, seed=episode_seed(7, task_id, e), max_steps=500)
+            ep = rollout_expert(env, seed=demo_attempt_seed(7, task_id, e), max_steps=500)
             assert ep.success, ep.failure_reason
             assert env.success()
             assert np.all(np.abs(ep.actions) <= 1.0)

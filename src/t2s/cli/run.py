@@ -16,13 +16,12 @@ console = Console()
 
 def task_order(suite: str, tasks: str | None, order: str, order_seed: int) -> list[int]:
     """The task ids in the order they are learnt."""
-    import numpy as np
-
     from t2s.envs.suites import parse_task_ids
+    from t2s.seeding import stream_rng
 
     ids = parse_task_ids(suite, tasks)
     if order == "shuffle":
-        return [ids[i] for i in np.random.default_rng(order_seed).permutation(len(ids))]
+        return [ids[i] for i in stream_rng(order_seed, "run.order").permutation(len(ids))]
     if order != "default":
         raise T2SError(f"--order must be default or shuffle, got {order!r}")
     return ids

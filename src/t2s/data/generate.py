@@ -37,10 +37,10 @@ import t2s
 from t2s import T2SError
 from t2s.data.hdf5 import FILE_SUFFIX, DemoFile, merge_demo_files, write_demo_file
 from t2s.data.libero_schema import file_meta, render_demo
-from t2s.envs.experts.bench import episode_seed
 from t2s.envs.render_profiles import check_render_profile
 from t2s.envs.suites import TaskSpec, get_task
 from t2s.files import atomic_path, directory_lock, save_npz, write_text
+from t2s.seeding import demo_attempt_seed
 
 MANIFEST = "t2s_demos.json"
 PARTIAL_DIR = "_partial"
@@ -212,7 +212,7 @@ def _rollout_unit(unit: tuple) -> tuple[int, int, bool, str]:
 
     suite, task_id, attempt, spec, path = unit
     env = _env_for(suite, task_id, cameras=False, spec=spec)
-    ep = rollout_expert(env, seed=episode_seed(spec.seed, task_id, attempt), action_noise=spec.action_noise)
+    ep = rollout_expert(env, seed=demo_attempt_seed(spec.seed, task_id, attempt), action_noise=spec.action_noise)
     arrays = {f"proprio_{k}": v for k, v in ep.proprio.items()} if ep.success else {}
     if ep.success:
         arrays.update(states=ep.states, actions=ep.actions)

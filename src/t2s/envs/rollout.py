@@ -29,10 +29,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from t2s import T2SError
-from t2s.envs.experts.bench import episode_seed
 from t2s.envs.libero_env import OBS_SOURCES
 from t2s.envs.step_timing import StepTimer
-from t2s.seeding import derived_seed
+from t2s.seeding import stream_seed
 from t2s.threads import flush_denormals, torch_threads
 
 SETTLE_STEPS = 5
@@ -40,8 +39,6 @@ SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
 CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")  # in the order the policy takes them
 #: What a worker sends back per step: the policy's inputs, nothing else.
 POLICY_OBS = (*CAMERAS, "joint_states", "gripper_states")
-#: Eval episodes are seeded apart from demo placements (bench/generate use the plain triple).
-EVAL_SEED_OFFSET = 1_000_003
 
 
 @dataclass(frozen=True)
@@ -86,7 +83,8 @@ class ActionSource(Protocol):
 
 
 def eval_seed(seed: int, task_id: int, episode: int) -> int:
-    return episode_seed(seed + EVAL_SEED_OFFSET, task_id, episode)
+    """The reset seed of evaluation episode ``episode`` (an init state index) of suite task ``task_id``."""
+    return stream_seed(seed, "eval.episode", task_id, episode)
 
 
 # -- worker side --------------------------------------------------------------------------
@@ -374,7 +372,8 @@ class PolicyActor:
             session.close()
 
     def start(self, slot: int, seed: int) -> None:
-        self.histories[slot] = self.policy.new_history(self.language, sampling_seed=derived_seed(self.seed, seed))
+        sampling_seed = stream_seed(self.seed, "eval.episode_sampling", seed)
+        self.histories[slot] = self.policy.new_history(self.language, sampling_seed=sampling_seed)
 
     def act(self, slots: Sequence[int], obs: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
         if self._session is None:

@@ -44,7 +44,7 @@ from t2s.lifelong.evaluation import EvalJob, Evaluator, RolloutEvaluator
 from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
 from t2s.lifelong.trainer import EpochStats, train_task
 from t2s.provenance import provenance
-from t2s.seeding import derived_seed, task_batch_rng, task_torch_seed
+from t2s.seeding import stream_rng, stream_seed
 from t2s.threads import torch_threads
 
 if TYPE_CHECKING:
@@ -257,7 +257,7 @@ class LifelongRun:
         has no current task to follow and trains as task ``stage.row``.
         """
         k, algo, config = stage.row, self.algo, self.config
-        torch.manual_seed(task_torch_seed(config.seed, s))
+        torch.manual_seed(stream_seed(config.seed, "train.torch", s))
         if s == 0:
             algo.policy.fit_proprio_normalisation(np.concatenate([self.features[t].proprio for t in stage.trains]))
         for t in stage.trains:
@@ -278,7 +278,7 @@ class LifelongRun:
 
         if 0 in when:
             evaluate_epoch(0)
-        stats = train_task(algo.policy, k, data, config.train, task_batch_rng(config.seed, s), after_epoch,
+        stats = train_task(algo.policy, k, data, config.train, stream_rng(config.seed, "train.batches", s), after_epoch,
                            algo.extra_loss(k), algo.after_step)
         if best:
             algo.restore(best[0][1])
@@ -353,7 +353,7 @@ class LifelongRun:
 def _sampling_seed(seed: int, after_task: int, epoch: int | None, task: int) -> int:
     """A sampling head's stream for one evaluation; a row's evaluation (epoch None) is apart
     from every in-training one, epoch 0 included."""
-    return derived_seed(seed, after_task, 0 if epoch is None else epoch + 1, task)
+    return stream_seed(seed, "eval.sampling", after_task, 0 if epoch is None else epoch + 1, task)
 
 
 def _request_differences(req: RunRequest, results: RunResults) -> list[str]:

@@ -112,9 +112,12 @@ def _invariant_md(run: RunResults) -> list[str]:
     if changed:
         return [f"**No-forgetting audit FAILED**: earlier tasks' outputs changed while learning task(s) "
                 f"{changed} (checked {checked}); this is a bug, please report it.", ""]
+    samples = run.config.get("policy", {}).get("head") == "gmm" and not run.config.get("eval", {}).get("greedy")
+    why = ("so a change in an earlier task's success comes from the evaluation (the sampling head's actions, drawn "
+           "afresh at each evaluation), not from forgetting" if samples else
+           "and with this deterministic head each earlier task's later evaluations repeat its first one exactly")
     return [f"No-forgetting audit: every earlier task's outputs on a fixed probe batch were bit-identical "
-            f"{checked}: a change in an earlier task's success comes from the evaluation (a sampling head's "
-            "actions, drawn afresh at each evaluation), not from forgetting.", ""]
+            f"{checked}, {why}.", ""]
 
 
 def write_report(run_dirs: list[Path], out: Path) -> Path:

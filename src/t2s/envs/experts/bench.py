@@ -13,15 +13,7 @@ from t2s.envs.experts import DEFAULT_MAX_STEPS, rollout_expert
 from t2s.envs.libero_env import EnvConfig, make_env
 from t2s.envs.suites import get_task
 from t2s.provenance import versions
-
-
-def episode_seed(seed: int, task_id: int, episode: int) -> int:
-    """Seed of episode ``episode`` of task ``task_id`` in a bench run seeded with ``seed``.
-
-    Derived with NumPy's SeedSequence, so seeds of different (seed, task, episode) never
-    collide by arithmetic accident and the same triple always gives the same placement.
-    """
-    return int(np.random.SeedSequence([seed, task_id, episode]).generate_state(1)[0])
+from t2s.seeding import demo_attempt_seed
 
 
 @dataclass
@@ -44,7 +36,7 @@ def bench_task(suite: str, task_id: int, episodes: int, seed: int, *, cameras: b
     with make_env(suite, task_id, cameras=cameras, seed=seed,
                   robot_init_noise=robot_init_noise) as env:
         for e in range(episodes):
-            ep_seed = episode_seed(seed, task_id, e)
+            ep_seed = demo_attempt_seed(seed, task_id, e)
             ep = rollout_expert(env, ep_seed, max_steps=max_steps)
             lengths.append(ep.num_steps)
             result.resampled += int(ep.seed != ep_seed)

@@ -9,6 +9,7 @@ import numpy as np
 
 from t2s.envs.experts.expert import Expert, make_expert
 from t2s.envs.experts.placement import MAX_RESAMPLES, sample_placement
+from t2s.seeding import action_noise_rng
 
 
 @dataclass
@@ -41,7 +42,6 @@ class ExpertEpisode:
 #: The action dimensions ``action_noise`` perturbs: the arm's translation and rotation,
 #: never the gripper (a flipped open/close command is a different demo, not a nearby state).
 ARM_DIMS = slice(0, 6)
-NOISE_STREAM = 0xDA27  # second word of the noise generator's seed, apart from the placement's
 DEFAULT_MAX_STEPS = 600
 
 
@@ -81,7 +81,7 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
     expert.begin()
     init_state = env.get_state()
     states, actions, executed, proprio = [], [], [], {k: [] for k in _proprio(obs)}
-    noise = np.random.default_rng([seed, NOISE_STREAM])
+    noise = action_noise_rng(seed)
     success = False
     for _ in range(max_steps):
         action = expert.act()

@@ -6,6 +6,7 @@ import numpy as np
 
 from t2s.envs.experts.control import NOOP
 from t2s.envs.experts.scene import Scene
+from t2s.seeding import placement_retry_seed
 
 #: Placements are sampled above their rest pose; objects fall for a few steps (some, like
 #: a bowl dropped into a drawer, for ~20). Settling runs at least SETTLE_STEPS no-ops and
@@ -63,5 +64,5 @@ def sample_placement(env, seed: int) -> tuple[int, dict, bool]:
         if ok:
             return candidate, obs, True
         if attempt < MAX_RESAMPLES:
-            candidate = int(np.random.SeedSequence([seed, attempt]).generate_state(1)[0])
+            candidate = placement_retry_seed(seed, attempt)
     return candidate, obs, False

@@ -35,6 +35,7 @@ from t2s.data.dataset import WindowDataset
 from t2s.lifelong.algorithms.base import register
 from t2s.lifelong.algorithms.sequential import Sequential
 from t2s.lifelong.trainer import perturb
+from t2s.seeding import stream_rng
 
 MEMORIES = ("first", "random")
 
@@ -63,7 +64,7 @@ class ExperienceReplay(Sequential):
             index=np.concatenate([self.kept[t] for t in sorted(self.kept)]),
         )
         # Task k's replay stream: a resumed run (which retrains task k from its start) repeats it.
-        rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, k, 7]))
+        rng = stream_rng(self.config.seed, "er.replay", k)
         train = self.config.train
 
         def passes() -> Iterator[dict[str, Tensor]]:
@@ -82,7 +83,7 @@ class ExperienceReplay(Sequential):
         own = data.index[data.index[:, 0] == k]  # in demo order, each demo's windows in step order
         n = int(self.options["n_memories"])
         if self.options["memory"] == "random":
-            order = np.random.default_rng(np.random.SeedSequence([self.config.seed, k])).permutation(len(own))
+            order = stream_rng(self.config.seed, "er.memory", k).permutation(len(own))
             self.kept[k] = own[order[:n]]
         else:
             self.kept[k] = own[:n].copy()

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,7 +25,7 @@ from t2s.data.dataset import WindowDataset
 from t2s.lifelong.algorithms.base import register
 from t2s.lifelong.algorithms.sequential import Sequential
 from t2s.lifelong.trainer import perturb
-from t2s.seeding import derived_seed
+from t2s.seeding import stream_rng, stream_seed
 
 
 @register("ewc")
@@ -58,11 +57,11 @@ class EWC(Sequential):
         """
         params = {n: p for n, p in self.policy.named_parameters() if p.requires_grad}
         fisher = {n: torch.zeros_like(p) for n, p in params.items()}
-        rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, k, 11]))
+        rng = stream_rng(self.config.seed, "ewc.fisher", k)
         batches = 0
         self.policy.train()
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(derived_seed(self.config.seed, k, 11))
+            torch.manual_seed(stream_seed(self.config.seed, "ewc.fisher", k))
             for batch in data.batches(self.config.train.batch_size, rng):
                 self.policy.zero_grad(set_to_none=True)
                 self.policy.loss(perturb(batch, self.policy, self.config.train), k).backward()

@@ -31,7 +31,6 @@ import contextlib
 from collections.abc import Iterator
 from dataclasses import replace
 
-import numpy as np
 import torch
 
 from t2s import T2SError
@@ -39,6 +38,7 @@ from t2s.data.dataset import WindowDataset
 from t2s.lifelong.algorithms.base import register
 from t2s.lifelong.algorithms.sequential import Sequential
 from t2s.lifelong.trainer import EpochStats, train_task
+from t2s.seeding import stream_rng
 
 
 @register("packnet")
@@ -110,7 +110,7 @@ class PackNet(Sequential):
     def retrain(self, k: int, data: WindowDataset) -> list[EpochStats]:
         """Task k's kept entries trained again on its windows (a fresh optimiser and schedule)."""
         config = replace(self.config.train, epochs=self.retrain_epochs)
-        rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, k, 13]))
+        rng = stream_rng(self.config.seed, "packnet.retrain", k)
         return train_task(self.policy, k, data, config, rng, after_step=self.after_step)
 
     @contextlib.contextmanager
