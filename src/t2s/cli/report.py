@@ -22,10 +22,10 @@ def report(
     from t2s.lifelong.sweep import SPEC_FILE, finished_runs, load_spec
     from t2s.report import write_report
 
-    sweeps = [path for path in runs if (path / SPEC_FILE).is_file()]
-    expanded = [run for path in runs for run in (finished_runs(path) if path in sweeps else [path])]
-    for path in sweeps:
-        left = len(load_spec(path).cells()) - len(finished_runs(path))
+    sweeps = {path: finished_runs(path) for path in runs if (path / SPEC_FILE).is_file()}
+    expanded = [run for path in runs for run in sweeps.get(path, [path])]
+    for path, finished in sweeps.items():
+        left = len(load_spec(path).cells()) - len(finished)
         if left:
             console.print(f"{path}: {left} cell(s) not finished are left out (`t2s sweep status {path}`)")
     if not expanded:
@@ -33,6 +33,6 @@ def report(
     if out is None:
         if len(sweeps) != 1 or len(runs) != 1:
             raise T2SError("give --out (the default, SWEEP/report, is for a report of one sweep)")
-        out = sweeps[0] / "report"
+        out = next(iter(sweeps)) / "report"
     path = write_report(expanded, out)
     console.print(f"report written to {path}")
