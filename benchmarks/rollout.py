@@ -86,9 +86,10 @@ def _loop(env, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False) -> dict:
+def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False, backend: str = "") -> dict:
     """Steps/s of ``workers`` envs running ``steps`` steps each, using only the API that the
-    baseline commit has too (its PolicyActor was no context manager)."""
+    baseline commit has too (its PolicyActor was no context manager). ``backend="ray"``: the
+    envs are Ray actors of a Ray instance started here, ``workers`` CPUs (benchmarks/ray_pool.py)."""
     import torch
     import torch.nn.functional as F
 
@@ -105,7 +106,12 @@ def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = 
         policy.add_task(t, F.normalize(base + 0.5 * torch.randn(384), dim=0))
     language = F.normalize(base, dim=0).numpy()
     extra = {"profile": True} if profile else {}
-    with EnvPool(EnvSpec(suite, task, vision="pooled", **extra), workers) as pool:
+    if backend == "ray":
+        import ray
+
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    pool_args = (backend,) if backend else ()  # the baseline's EnvPool takes no backend
+    with EnvPool(EnvSpec(suite, task, vision="pooled", **extra), workers, *pool_args) as pool:
         rates = []
         for measured_steps in (5, steps):  # a short warm-up evaluation, then the measured one
             actor = PolicyActor(policy, NUM_TASKS - 1, language)

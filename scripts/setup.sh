@@ -25,5 +25,5 @@ fi
 PYTHON=${PYTHON:-python3.11}
 command -v "$PYTHON" >/dev/null 2>&1 || { echo "[setup] $PYTHON not found: t2s needs Python 3.11"; exit 1; }
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-.venv/bin/python -m pip install -q -e ".[dev]" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
+.venv/bin/python -m pip install -q -e ".[dev,cluster]" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
 echo "[setup] ready: .venv/bin/t2s"

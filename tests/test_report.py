@@ -13,11 +13,13 @@ from t2s.report import write_report
 
 
 def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
-         audit: dict[str, bool] | None = None, options: dict | None = None) -> Path:
+         audit: dict[str, bool] | None = None, options: dict | None = None, policy: dict | None = None,
+         task_ids: tuple[int, int] = (8, 3)) -> Path:
     """A finished two-task run with the given success matrix (epoch-1 evaluations too)."""
-    run = RunResults("libero_goal", algo, [8, 3], ["a", "b"], {"profile": "smoke", "train": {"epochs": 2},
-                     "eval": {"episodes": 10, "max_steps": 30}}, seed, {"git_commit": "abc"}, finished_tasks=2,
-                     algo_options=options or {})
+    config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30},
+              **({"policy": policy} if policy else {})}
+    run = RunResults("libero_goal", algo, list(task_ids), ["a", "b"], config, seed, {"git_commit": "abc"},
+                     finished_tasks=2, algo_options=options or {})
     for i, row in enumerate(rates):
         run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
         run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
@@ -130,3 +132,51 @@ def test_runs_with_other_algorithm_options_are_other_rows_never_averaged(tmp_pat
     assert "## t2s (mu=0.5) on libero_goal, seed 0" in text
     records = json.loads((tmp_path / "report" / "report.json").read_text())["runs"]
     assert [r["algo_options"] for r in records] == [{}, {"mu": 0.5}]
+
+
+def test_the_papers_numbers_follow_each_algorithms_rows_and_a_ledger_says_where_time_went(tmp_path: Path):
+    import json
+
+    runs = [_run(tmp_path, "t2s_mu", "t2s", 0, [[0.8], [0.8, 0.9]], options={"mu": 0.5}),
+            _run(tmp_path, "t2s", "t2s", 0, [[0.8], [0.8, 0.9]]),
+            _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]]),
+            _run(tmp_path, "mine", "my_method", 0, [[0.5], [0.5, 0.5]])]
+    path = write_report(runs, tmp_path / "report")
+    table = path.read_text().split("### Diagonal `final`")[1].split("###")[0]
+    rows = [line.split(" | ")[0].removeprefix("| ") for line in table.splitlines() if line.startswith("| ")]
+    # the paper's row once after all of an algorithm's rows; none for an algorithm it does not have
+    assert rows[1:] == ["my_method", "sequential", "*paper: sequential*", "t2s", "t2s (mu=0.5)", "*paper: t2s*"]
+    assert "| *paper: t2s* | *84.0 ± 1.0* | *-1.0 ± 2.0* | *70.0 ± 2.0* |" in table  # libero_goal
+    ledger = path.read_text().split("## Time ledger")[1]
+    assert f"| `{runs[2]}` | 4.0 | 5.0 | 5 | 0 | 9.0 |" in ledger  # 2 epochs × 2 min; 5 evaluations × 1 min
+    assert f"| `{runs[1]}` | 4.0 | 4.0 | 4 | 1 | 8.0 |" in ledger
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert data["paper_table_i"]["er"]["libero_spatial"] == [[65, 3], [27, 3], [56, 1]]
+    assert data["runs"][2]["time"] == {"training_s": 240.0, "evaluation_s": 300.0, "rolled_out": 5, "copied": 0}
+
+
+def test_ablations_compare_runs_that_differ_in_one_setting_with_a_table_and_a_figure_each(tmp_path: Path):
+    usual = {"mu": 0.9, "guidance": "language"}
+    runs = [_run(tmp_path, "s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True, policy=usual),
+            _run(tmp_path, "s1", "t2s", 1, [[0.6], [0.6, 0.7]], tokens=True, policy=usual),
+            _run(tmp_path, "mu", "t2s", 0, [[0.4], [0.4, 0.5]], tokens=True, policy={**usual, "mu": 0.5}),
+            _run(tmp_path, "naive", "t2s", 0, [[0.2], [0.2, 0.3]], tokens=True, policy={**usual, "guidance": "naive"}),
+            _run(tmp_path, "order", "t2s", 0, [[1.0], [1.0, 1.0]], tokens=True, policy=usual, task_ids=(3, 8)),
+            # μ 0.5 with naive tokens differs in two settings: in no ablation
+            _run(tmp_path, "both", "t2s", 0, [[0.0], [0.0, 0.0]], tokens=True, policy={"mu": 0.5, "guidance": "naive"}),
+            _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])]
+    text = write_report(runs, tmp_path / "report").read_text()
+    section = text.split("## Ablations (T2S)")[1].split("## Time ledger")[0]
+    mu = section.split("### libero_goal: mu")[1].split("###")[0]
+    # final FWT: the usual runs 85 and 65 -> 75 ± 10; μ 0.5: 45 (the run with two changes left out)
+    assert "| 0.5 | 1 | " in mu and "| 0.9 | 2 | " in mu
+    assert mu.split("| 0.9 | 2 | ")[1].split(" | ")[3] == "75.0 ± 10.0"
+    assert mu.split("| 0.5 | 1 | ")[1].split(" | ")[3] == "45.0 ± 0.0"
+    guidance = section.split("### libero_goal: guidance")[1].split("###")[0]
+    assert "| language | 2 |" in guidance and "| naive | 1 |" in guidance
+    order = section.split("### libero_goal: order")[1]
+    assert "| 8,3 | 2 |" in order and "| 3,8 | 1 |" in order  # the task ids in the order learnt
+    for name in ("ablation_libero_goal_mu", "ablation_libero_goal_guidance", "ablation_libero_goal_tokens",
+                 "ablation_libero_goal_order"):
+        png = tmp_path / "report" / f"{name}.png"
+        assert f"({png.name})" in section and mpimg.imread(png).shape[0] > 100

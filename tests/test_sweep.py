@@ -75,3 +75,20 @@ def test_each_task_makes_one_one_task_run_per_task_and_a_grid_only_where_it_appl
     command = cell_command(spec, cell, tmp_path)
     assert command[command.index("--tasks") + 1] == "9" and command[command.index("--seed") + 1] == "1"
     assert command[command.index("--algo-option") + 1] == "mu=0.5"
+
+
+def test_task_orders_are_an_axis_and_a_shuffled_cell_runs_its_order(tmp_path: Path):
+    from t2s import T2SError
+    from t2s.lifelong.sweep import SweepSpec, cell_command
+
+    spec = SweepSpec(suites=[SMALL_SUITE], algos=["t2s", "sequential"], seeds=[0], profile="laptop",
+                     orders=["default", "shuffle:3"], data={SMALL_SUITE: "data"})
+    cells = {c.name: c for c in spec.cells()}
+    assert sorted(cells) == [f"{SMALL_SUITE}/{a}/seed0" for a in ("sequential", "sequential_order-shuffle3")] + \
+        [f"{SMALL_SUITE}/{a}/seed0" for a in ("t2s", "t2s_order-shuffle3")]
+    shuffled = cell_command(spec, cells[f"{SMALL_SUITE}/t2s_order-shuffle3/seed0"], tmp_path)
+    assert shuffled[shuffled.index("--order") + 1:shuffled.index("--order") + 4] == ["shuffle", "--order-seed", "3"]
+    assert "--order" not in cell_command(spec, cells[f"{SMALL_SUITE}/t2s/seed0"], tmp_path)
+    for bad in (["random"], ["shuffle:x"]):
+        with pytest.raises(T2SError, match="--orders"):
+            SweepSpec(suites=[SMALL_SUITE], algos=["t2s"], seeds=[0], profile="laptop", orders=bad).check()

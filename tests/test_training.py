@@ -114,6 +114,14 @@ def test_selection_rule_is_checked_and_an_old_best_epoch_run_is_not_continued_un
     assert plain.eval.select == "last"
 
 
+def test_the_evaluation_backend_is_checked_and_older_runs_read_as_the_process_pool():
+    with pytest.raises(T2SError, match="backend must be one of"):
+        profile("smoke").with_overrides(eval={"backend": "mpi"})
+    stored = profile("smoke").to_dict()
+    del stored["eval"]["backend"]  # runs stored before the field existed
+    assert RunConfig.from_dict(stored).eval.backend == "process"
+
+
 def test_two_settings_after_one_set_get_a_hint(cli):
     slip = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--set", "train.epochs=1", "eval.episodes=2")
     assert slip.returncode == 2 and "--set train.epochs=1 --set eval.episodes=2" in slip.stderr.replace("\n", "")

@@ -36,13 +36,21 @@ def sweep(
     seeds: str = typer.Option("0", "--seeds", help="Comma-separated run seeds."),
     grid: list[str] = typer.Option(None, "--grid", help="An option's values, name=v1,v2 (e.g. mu=0.5,0.9); "
                                    "cells only for algorithms that take it."),
+    orders: str = typer.Option("default", "--orders", help="Comma-separated task orders: default, "
+                               "shuffle:<seed> (e.g. default,shuffle:0,shuffle:1)."),
     profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
     tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids of every suite (default: all)."),
     each_task: bool = typer.Option(False, "--each-task", help="One one-task run per task id (single-task "
                                    "success task by task) instead of one lifelong run over them."),
     overrides: list[str] = typer.Option(None, "--set", help="A setting of every cell: section.field=value."),
     out: Path = typer.Option(None, "--out", "-o", help="The sweep directory."),
-    max_parallel: int = typer.Option(1, "--max-parallel", help="Cells run at once (each its own process)."),
+    max_parallel: int = typer.Option(None, "--max-parallel", help="Cells run at once, each its own process "
+                                     "(default: 1 here; with --ray, as many as the cluster's CPUs take)."),
+    ray: str = typer.Option(None, "--ray", help="Run the cells as Ray tasks on the cluster at this address "
+                            "(auto: $RAY_ADDRESS or the one `ray start --head` began here); the sweep "
+                            "directory and demos must be on a filesystem every node shares."),
+    cpus_per_cell: float = typer.Option(None, "--cpus-per-cell", help="CPUs a cell reserves on its Ray node "
+                                        "(default: its eval.workers, 1 with eval.backend=ray)."),
     data_root: Path = typer.Option(None, "--data-root", help="Demos of suite S in ROOT/S (default: "
                                    "data/demos_action_noise<STD>, as t2s reproduce)."),
     demos_per_task: int = typer.Option(50, "--demos-per-task", "-n", help="Demos generated per task."),
@@ -63,12 +71,13 @@ def sweep(
     if suites is None or algos is None or out is None:
         raise T2SError("give --suites, --algos and --out (or `t2s sweep status DIR`)")
     suite_list = [check_suite(s) for s in _split(suites, "--suites")]
-    named_profile(profile).with_overrides(**parse_overrides(overrides))  # bad settings fail before any work
+    config = named_profile(profile).with_overrides(**parse_overrides(overrides))  # bad settings fail before any work
     recipe = DataRecipe(demos_per_task, data_seed, image_size, action_noise)
     data = {s: str((data_root / s) if data_root else recipe.default_dir(s)) for s in suite_list}
     spec = SweepSpec(suites=suite_list, algos=_split(algos, "--algos"),
                      seeds=_seeds(seeds), profile=profile, grid=parse_grid(grid),
-                     tasks=tasks, each_task=each_task, overrides=list(overrides or []), data=data)
+                     tasks=tasks, each_task=each_task, overrides=list(overrides or []), data=data,
+                     orders=_split(orders, "--orders"))
     spec = open_sweep(out, spec)
     for suite in spec.suites:
         console.rule(f"{suite}: demos and features in {spec.data[suite]}")
@@ -80,7 +89,9 @@ def sweep(
         what = status.reason if status.state == "failed" else f"{status.finished_tasks}/{status.tasks} tasks"
         console.print(f"{status.cell.name}: {status.state} ({what})", highlight=False)
 
-    statuses = run_cells(spec, out, max_parallel, done)
+    if cpus_per_cell is None:  # the env processes a cell runs here; its env actors reserve their own
+        cpus_per_cell = 1 if config.eval.backend == "ray" else config.eval.workers
+    statuses = run_cells(spec, out, max_parallel, done, ray=ray, cpus_per_cell=cpus_per_cell)
     print_status(statuses)
     failed = [s for s in statuses if s.state == "failed"]
     if failed:

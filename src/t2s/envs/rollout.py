@@ -93,16 +93,50 @@ def eval_seed(seed: int, task_id: int, episode: int) -> int:
 WORKER_ENV = {"LP_NUM_THREADS": "0"}
 
 
-def _worker(spec: EnvSpec, conn: Connection) -> None:
-    for name, value in WORKER_ENV.items():
-        os.environ.setdefault(name, value)  # before the first GL context; a user's setting wins
-    from t2s.envs.libero_env import make_env
+class EnvServer:
+    """One env of the spec and its encoder, answering ``reset``/``step`` requests: the whole
+    job of an evaluation worker, whichever backend hosts it (a process, a Ray actor)."""
 
+    def __init__(self, spec: EnvSpec) -> None:
+        for name, value in WORKER_ENV.items():
+            os.environ.setdefault(name, value)  # before the first GL context; a user's setting wins
+        from t2s.envs.libero_env import make_env
+
+        self.env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
+                            render_profile=spec.render_profile)
+        self.encoder = _worker_encoder(spec)
+        self.timer = StepTimer(self.env) if spec.profile else None
+
+    def handle(self, kind: str, payload: Any) -> tuple[str, Any]:
+        """``("obs", (policy inputs, success, timings))``, or ``("error", reason)`` if the sim failed."""
+        started = time.perf_counter()
+        try:
+            if kind == "reset":
+                state, seed = payload
+                self.env.reset_to(state, seed=seed)
+                for _ in range(SETTLE_STEPS):
+                    obs, *_ = self.env.step(SETTLE_ACTION)
+            else:
+                obs, *_ = self.env.step(payload)
+            sent = {k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}
+            if self.encoder is not None:
+                sent["features"] = self.encoder(sent, self.timer)
+            success = self.env.success()
+            timings = None
+            if self.timer is not None:
+                timings = self.timer.take()
+                timings["worker other"] = time.perf_counter() - started - sum(timings.values())
+            return "obs", (sent, success, timings)
+        except Exception as err:  # noqa: BLE001 - MuJoCo instabilities surface as exceptions
+            return "error", f"{type(err).__name__}: {err}"
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _worker(spec: EnvSpec, conn: Connection) -> None:
     try:
-        env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
-                       render_profile=spec.render_profile)
-        encoder = _worker_encoder(spec)
-        timer = StepTimer(env) if spec.profile else None
+        server = EnvServer(spec)
     except Exception:  # noqa: BLE001 - reported to the main process, which decides
         conn.send(("error", traceback.format_exc(limit=3)))
         return
@@ -110,28 +144,9 @@ def _worker(spec: EnvSpec, conn: Connection) -> None:
     while True:
         kind, payload = conn.recv()
         if kind == "close":
-            env.close()
+            server.close()
             return
-        started = time.perf_counter()
-        try:
-            if kind == "reset":
-                state, seed = payload
-                env.reset_to(state, seed=seed)
-                for _ in range(SETTLE_STEPS):
-                    obs, *_ = env.step(SETTLE_ACTION)
-            else:
-                obs, *_ = env.step(payload)
-            sent = {k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}
-            if encoder is not None:
-                sent["features"] = encoder(sent, timer)
-            success = env.success()
-            timings = None
-            if timer is not None:
-                timings = timer.take()
-                timings["worker other"] = time.perf_counter() - started - sum(timings.values())
-            conn.send(("obs", (sent, success, timings)))
-        except Exception as err:  # noqa: BLE001 - MuJoCo instabilities surface as exceptions
-            conn.send(("error", f"{type(err).__name__}: {err}"))
+        conn.send(server.handle(kind, payload))
 
 
 def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray], StepTimer | None], np.ndarray] | None:
@@ -158,8 +173,13 @@ def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray], StepTimer
     return encode
 
 
-class _Worker:
-    """One env process; ``call`` returns its answer, or ``("error", reason)`` if it died."""
+class ProcessWorker:
+    """One env process; ``call`` returns its answer, or ``("error", reason)`` if it died.
+
+    A worker backend offers ``send``/``receive``/``call``/``restart``/``close``, a ``handle``
+    to wait on while a request is out, and ``wait(handles)``: those of them that are ready.
+    (``t2s.envs.ray_pool.RayWorker`` is the other.)
+    """
 
     def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
@@ -174,6 +194,14 @@ class _Worker:
         kind, payload = self.receive()
         if kind != "ready":
             raise T2SError(f"the evaluation env for {self.spec} did not start (run `t2s envs check`):\n{payload}")
+
+    @property
+    def handle(self) -> Connection:
+        return self.conn
+
+    @staticmethod
+    def wait(handles: list[Any]) -> list[Any]:
+        return wait(handles)
 
     def receive(self) -> tuple[str, Any]:
         try:
@@ -209,17 +237,37 @@ class _Worker:
         self.conn.close()
 
 
-class EnvPool:
-    """W worker envs of one task, kept across evaluations of that task."""
+BACKENDS = ("process", "ray")
 
-    def __init__(self, spec: EnvSpec, workers: int) -> None:
+
+def _worker_class(backend: str) -> type:
+    if backend == "process":
+        return ProcessWorker
+    if backend == "ray":
+        from t2s.envs.ray_pool import RayWorker
+
+        return RayWorker
+    raise T2SError(f"unknown evaluation backend {backend!r}: choose one of {', '.join(BACKENDS)}")
+
+
+class EnvPool:
+    """W worker envs of one task, kept across evaluations of that task.
+
+    ``backend``: ``process`` (W processes on this machine) or ``ray`` (W Ray actors, one env
+    each, wherever the cluster has room: ``t2s.envs.ray_pool``). Both serve the same
+    ``EnvServer``, so episodes are the same either way.
+    """
+
+    def __init__(self, spec: EnvSpec, workers: int, backend: str = "process") -> None:
         self.spec = spec
-        self.workers: list[_Worker] = []
+        self.workers: list[Any] = []
         self._seconds: dict[str, float] = {}  # EnvSpec.profile: time per part, summed over steps
         self._timed_steps = 0
+        worker = _worker_class(backend)
+        self._wait = worker.wait
         try:
             for _ in range(max(1, workers)):
-                self.workers.append(_Worker(spec))
+                self.workers.append(worker(spec))
         except BaseException:
             self.close()
             raise
@@ -311,8 +359,8 @@ class EnvPool:
         for slot in range(len(self.workers)):
             start(slot)
         while live:
-            ready = wait([self.workers[slot].conn for slot in live])
-            for slot in [s for s in sorted(live) if self.workers[s].conn in ready]:
+            ready = self._wait([self.workers[slot].handle for slot in live])
+            for slot in [s for s in sorted(live) if self.workers[s].handle in ready]:
                 kind, payload = self.workers[slot].receive()
                 live[slot]["steps"] += 1
                 if kind == "error":

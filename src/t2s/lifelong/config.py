@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 from t2s import T2SError
-from t2s.dataclass_checks import check_choices, fill_absent
+from t2s.dataclass_checks import absent, check_choices, fill_absent
 from t2s.models.policy import PolicyConfig
 
 
@@ -34,6 +34,7 @@ class TrainConfig:
 
 
 Selection = Literal["last", "libero"]
+Backend = Literal["process", "ray"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,9 @@ class EvalConfig:
     max_steps: int = 600
     every: int = 5  # evaluate the current task every N epochs (and after epoch 1 and the last)
     workers: int = 2  # env processes; the policy acts in the main process (results do not depend on W)
+    # Where the W envs run: ``process`` (processes on this machine) or ``ray`` (Ray actors,
+    # anywhere on the cluster this process joins, ``t2s.envs.ray_pool``); same episodes.
+    backend: Backend = field(default="process", metadata=absent("process"))
     # Intra-op threads of the policy in the main process, which shares the cores with the env
     # workers (they encode their cameras on one thread each): with more, every op waits for
     # a descheduled thread.
@@ -90,7 +94,7 @@ class RunConfig:
             return cls(
                 profile=data["profile"], seed=data["seed"],
                 policy=PolicyConfig(**fill_absent(PolicyConfig, data["policy"])),
-                train=TrainConfig(**data["train"]), eval=EvalConfig(**data["eval"]),
+                train=TrainConfig(**data["train"]), eval=EvalConfig(**fill_absent(EvalConfig, data["eval"])),
             )
         except (KeyError, TypeError) as err:
             raise T2SError(f"the stored run config does not fit this version of t2s ({err})") from None

@@ -102,7 +102,7 @@ class RolloutEvaluator:
         spec = EnvSpec(self.suite, task_id, f.meta["image_size"][0], f.render_profile, self.config.policy.visual)
         if self.pool is None or self.pool.spec != spec:
             self.close()
-            self.pool = EnvPool(spec, min(self.workers, episodes))
+            self.pool = EnvPool(spec, min(self.workers, episodes), self.config.eval.backend)
         return self.pool
 
     def close(self) -> None:

@@ -136,16 +136,20 @@ class RunResults:
                 values.append(libero_curve_score([e.rate for e in curve]))
         return values
 
-    def cost_note(self) -> str:
-        """Where the run's time went, and how many evaluations were copied, not rolled out.
-
-        Summed from the stored timings, so it holds for a run resumed across sessions too.
-        """
-        training = sum(epoch["seconds"] for task in self.train for epoch in task) / 60
+    def time_ledger(self) -> dict[str, float]:
+        """Seconds of training and of rolled-out evaluations, and how many evaluations were rolled
+        out or copied; summed from the stored timings, so it holds for a run resumed across sessions."""
         rolled = [e for e in self.evaluations if e.reused_from is None]
-        note = (f"Training {training:.0f} min; evaluation {sum(e.seconds for e in rolled) / 60:.0f} min "
-                f"for the {len(rolled)} evaluations rolled out")
-        copied = len(self.evaluations) - len(rolled)
+        return {"training_s": sum(epoch["seconds"] for task in self.train for epoch in task),
+                "evaluation_s": sum(e.seconds for e in rolled), "rolled_out": len(rolled),
+                "copied": len(self.evaluations) - len(rolled)}
+
+    def cost_note(self) -> str:
+        """Where the run's time went, and how many evaluations were copied, not rolled out."""
+        ledger = self.time_ledger()
+        note = (f"Training {ledger['training_s'] / 60:.0f} min; evaluation {ledger['evaluation_s'] / 60:.0f} min "
+                f"for the {ledger['rolled_out']} evaluations rolled out")
+        copied = ledger["copied"]
         if copied:
             note += (f"; {copied} of {len(self.evaluations)} evaluations were copied from an earlier one of the "
                      "same task with an identical policy fingerprint and settings (eval.reuse_identical)")

@@ -22,9 +22,12 @@ import fcntl
 import itertools
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,11 +47,13 @@ class Cell:
     seed: int
     options: dict[str, Any] = field(default_factory=dict)
     task: int | None = None  # a one-task run of this task id (``--each-task``); None: the spec's tasks
+    order: str = "default"  # the task order: ``default`` or ``shuffle:<seed>`` (``t2s run --order``)
 
     @property
     def name(self) -> str:
-        """``<suite>[/task<K>]/<algo>[_<option>-<value>…]/seed<S>``: the cell's directory under the sweep."""
+        """``<suite>[/task<K>]/<algo>[_<option>-<value>…][_order-shuffle<N>]/seed<S>``: the cell's directory."""
         opts = "".join(f"_{k}-{v}" for k, v in sorted(self.options.items()))
+        opts += "" if self.order == "default" else f"_order-{self.order.replace(':', '')}"
         task = "" if self.task is None else f"/task{self.task}"
         return f"{self.suite}{task}/{self.algo}{opts}/seed{self.seed}"
 
@@ -66,9 +71,10 @@ class SweepSpec:
     each_task: bool = False  # one one-task run per task id instead of one run over all of them
     overrides: list[str] = field(default_factory=list)  # --set for every cell
     data: dict[str, str] = field(default_factory=dict)  # suite -> its demo directory
+    orders: list[str] = field(default_factory=lambda: ["default"])  # task orders: default, shuffle:<seed>
 
     def cells(self) -> list[Cell]:
-        """Suite by suite, algorithm by algorithm, each option combination, seed by seed."""
+        """Suite by suite, algorithm by algorithm, each option combination and task order, seed by seed."""
         from t2s.envs.suites import parse_task_ids
 
         cells = []
@@ -77,12 +83,18 @@ class SweepSpec:
             for task, algo in itertools.product(tasks, self.algos):
                 takes = algorithm_class(algo).option_defaults
                 axes = {name: values for name, values in self.grid.items() if name in takes}
-                for combo in itertools.product(*axes.values()):
+                for combo, order in itertools.product(itertools.product(*axes.values()), self.orders):
                     options = dict(zip(axes, combo, strict=True))
-                    cells += [Cell(suite, algo, seed, options, task) for seed in self.seeds]
+                    cells += [Cell(suite, algo, seed, options, task, order) for seed in self.seeds]
         return cells
 
     def check(self) -> None:
+        for order in self.orders:
+            kind, _, seed = order.partition(":")
+            if not (order == "default" or (kind == "shuffle" and seed.isdigit())):
+                raise T2SError(f"--orders {order!r}: give default or shuffle:<seed>, e.g. --orders default,shuffle:0")
+        if self.each_task and self.orders != ["default"]:
+            raise T2SError("--each-task runs one task per cell: there is no task order to shuffle")
         unknown = [name for name in self.grid
                    if not any(name in algorithm_class(a).option_defaults for a in self.algos)]
         if unknown:
@@ -127,6 +139,8 @@ def cell_command(spec: SweepSpec, cell: Cell, out: Path) -> list[str]:
                 "--data", spec.data[cell.suite], "--out", str(run_dir)]
     tasks = spec.tasks if cell.task is None else str(cell.task)
     command += ["--tasks", tasks] if tasks else []
+    if cell.order != "default":
+        command += ["--order", "shuffle", "--order-seed", cell.order.partition(":")[2]]
     command += [arg for item in spec.overrides for arg in ("--set", item)]
     command += [arg for k, v in sorted(cell.options.items()) for arg in ("--algo-option", f"{k}={json.dumps(v)}")]
     return command
@@ -171,27 +185,99 @@ def cell_status(out: Path, cell: Cell) -> CellStatus:
     return status
 
 
-def run_cells(spec: SweepSpec, out: Path, max_parallel: int = 1, on_done=lambda status: None) -> list[CellStatus]:
-    """Every cell not done yet, ``max_parallel`` at a time, each in its own ``t2s run`` process."""
-    if max_parallel < 1:
+def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None = None, where: str = "") -> int:
+    """Run (or continue) ``cell`` in a ``t2s run`` process on this machine; its exit status.
+
+    Whatever hosts it (a thread of the local sweep, a Ray task on some node), the outcome is
+    in the cell's directory: ``log.txt`` (headed by ``where`` it ran, if given) and, for a
+    failure, ``failed.json``. The process dies with its host, so a cell whose host was lost
+    holds no lock when it is retried elsewhere; a retry that finds the lock still held waits
+    for the dying process to let go.
+    """
+    out = Path(out)
+    if not (out / SPEC_FILE).is_file():
+        raise T2SError(f"{socket.gethostname()} cannot see the sweep directory {out} (no {SPEC_FILE} there): "
+                       "on a cluster the sweep directory and the demos must be on a filesystem every node "
+                       "mounts at the same path")
+    run_dir = out / cell.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _wait_for_unlock(run_dir, LOCK_WAIT_S)
+    with open(run_dir / LOG_FILE, "a") as log:
+        if where:
+            log.write(f"[sweep] {cell.name} {where}, {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+            log.flush()
+        process = subprocess.Popen(cell_command(spec, cell, out), stdout=log, stderr=subprocess.STDOUT,
+                                   env={**os.environ, "COLUMNS": "120", **(env or {})}, preexec_fn=_die_with_parent)
+        returncode = process.wait()
+    _record_outcome(run_dir, returncode)
+    return returncode
+
+
+LOCK_WAIT_S = 120
+
+
+def _wait_for_unlock(run_dir: Path, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while is_running(run_dir) and time.monotonic() < deadline:
+        time.sleep(1.0)
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: Linux kills it when its parent (the sweep, a Ray worker) dies."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+Submit = Callable[[Cell], Future]
+
+
+def _local_submitter(spec: SweepSpec, out: Path, pool: ThreadPoolExecutor) -> Submit:
+    return lambda cell: pool.submit(run_cell, spec, cell, out)
+
+
+def _ray_submitter(spec: SweepSpec, out: Path, address: str, cpus_per_cell: float, retries: int) -> Submit:
+    """Each cell a Ray task that asks for ``cpus_per_cell`` CPUs; a task whose node dies is
+    run again elsewhere (``retries`` times), continuing the cell from its results.json."""
+    from t2s.cluster import cluster_address, connect
+
+    ray = connect(address)
+    remote = ray.remote(num_cpus=cpus_per_cell, max_retries=retries)(_run_cell_on_node)
+    env = {"RAY_ADDRESS": cluster_address()}  # a cell with eval.backend=ray joins this cluster
+    return lambda cell: remote.remote(spec, cell, str(out), env).future()
+
+
+def _run_cell_on_node(spec: SweepSpec, cell: Cell, out: str, env: dict[str, str]) -> int:
+    from t2s.cluster import node_id
+
+    return run_cell(spec, cell, Path(out), env, where=f"on Ray node {node_id()} ({socket.gethostname()})")
+
+
+def run_cells(spec: SweepSpec, out: Path, max_parallel: int | None = None, on_done=lambda status: None,
+              ray: str | None = None, cpus_per_cell: float = 1, retries: int = 3) -> list[CellStatus]:
+    """Every cell not done yet, each in its own ``t2s run`` process: on this machine,
+    ``max_parallel`` at a time (default 1), or with ``ray`` (a cluster address or ``auto``) as
+    Ray tasks, ``max_parallel`` at a time (default: as many as the cluster's CPUs take)."""
+    if max_parallel is not None and max_parallel < 1:
         raise T2SError(f"--max-parallel must be at least 1, not {max_parallel}")
     todo = [c for c in spec.cells() if cell_status(out, c).state not in ("done", "running")]
-    running: dict[subprocess.Popen, tuple[Cell, Any]] = {}
-    while todo or running:
-        while todo and len(running) < max_parallel:
-            cell = todo.pop(0)
-            run_dir = Path(out) / cell.name
-            run_dir.mkdir(parents=True, exist_ok=True)
-            log = open(run_dir / LOG_FILE, "a")  # noqa: SIM115 (closed when the process ends)
-            process = subprocess.Popen(cell_command(spec, cell, out), stdout=log, stderr=subprocess.STDOUT,
-                                       env={**os.environ, "COLUMNS": "120"})
-            running[process] = (cell, log)
-        for process in [p for p in running if p.poll() is not None]:
-            cell, log = running.pop(process)
-            log.close()
-            _record_outcome(Path(out) / cell.name, process.returncode)
-            on_done(cell_status(out, cell))
-        time.sleep(0.2)
+    limit = max_parallel or (len(todo) if ray else 1)
+    with ThreadPoolExecutor(max_workers=max(1, limit)) as threads:
+        submit = (_ray_submitter(spec, out, ray, cpus_per_cell, retries) if ray
+                  else _local_submitter(spec, out, threads))
+        running: dict[Future, Cell] = {}
+        while todo or running:
+            while todo and len(running) < limit:
+                cell = todo.pop(0)
+                running[submit(cell)] = cell
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                cell = running.pop(future)
+                if future.exception() is not None:
+                    _record_failure(Path(out) / cell.name, future.exception())
+                on_done(cell_status(out, cell))
     return [cell_status(out, c) for c in spec.cells()]
 
 
@@ -206,6 +292,38 @@ def _record_outcome(run_dir: Path, returncode: int) -> None:
     # t2s's message (maybe wrapped over lines), else a crash's last traceback line
     reason = " ".join(lines[starts[-1]:]) if starts else (lines[-1] if lines else f"exit status {returncode}")
     write_text(failed, json.dumps({"returncode": returncode, "reason": reason}) + "\n")
+
+
+def _record_failure(run_dir: Path, error: BaseException) -> None:
+    """``failed.json`` for a cell its host failed (not its own run), e.g. a node that cannot
+    see the sweep directory, or a cell whose nodes died more often than its retries."""
+    cause = getattr(error, "cause", None) or error  # Ray wraps the task's own exception
+    lines = [line.strip() for line in str(cause).splitlines() if line.strip()]
+    reason = " ".join(lines) if isinstance(cause, T2SError) else (lines[-1] if lines else type(cause).__name__)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / FAILED_FILE, json.dumps({"returncode": None, "reason": reason}) + "\n")
+
+
+def _record_outcome(run_dir: Path, returncode: int) -> None:
+    """``failed.json`` with the error's last line for a failed cell; none for a finished one."""
+    failed = run_dir / FAILED_FILE
+    if returncode == 0:
+        failed.unlink(missing_ok=True)
+        return
+    lines = [line.strip() for line in (run_dir / LOG_FILE).read_text(errors="replace").splitlines() if line.strip()]
+    starts = [i for i, line in enumerate(lines) if line.startswith("error:")]  # t2s's message, maybe wrapped
+    # t2s's message (maybe wrapped over lines), else a crash's last traceback line
+    reason = " ".join(lines[starts[-1]:]) if starts else (lines[-1] if lines else f"exit status {returncode}")
+    write_text(failed, json.dumps({"returncode": returncode, "reason": reason}) + "\n")
+
+
+def _record_failure(run_dir: Path, error: BaseException) -> None:
+    """``failed.json`` for a cell whose host failed it (not its own run): why, in a line."""
+    cause = getattr(error, "cause", None) or error  # Ray wraps the task's own exception
+    text = str(cause).strip().splitlines()
+    reason = text[-1] if isinstance(cause, T2SError) is False and text else " ".join(text) or type(cause).__name__
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / FAILED_FILE, json.dumps({"returncode": None, "reason": reason}) + "\n")
 
 
 def finished_runs(out: Path) -> list[Path]:

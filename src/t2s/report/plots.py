@@ -92,3 +92,67 @@ def token_usage(run: RunResults, path: Path) -> Path | None:
     right.set_title("trained / active, all layers", fontsize=9)
     fig.suptitle(f"T2S token usage on {run.suite}")
     return _save(fig, path)
+
+
+Stats = dict[object, dict[tuple[str, str], tuple[float, float]]]  # value -> (reading, metric) -> mean, SE
+
+
+def mu_curve(stats: Stats, readings: tuple[str, ...], metrics: tuple[str, ...], title: str, path: Path) -> Path:
+    """FWT / NBT / AUC against μ, one panel per diagonal reading, ± standard error."""
+    mus = sorted(stats, key=float)
+    fig, axes = plt.subplots(1, len(readings), figsize=(5 * len(readings), 3.5), sharey=True, layout="constrained")
+    for ax, reading in zip(np.atleast_1d(axes), readings):
+        for metric in metrics:
+            means, ses = zip(*(stats[mu][(reading, metric)] for mu in mus))
+            ax.errorbar([float(mu) for mu in mus], means, yerr=ses, marker="o", capsize=3, label=metric.upper())
+        ax.set_xlabel("μ")
+        ax.set_title(f"diagonal `{reading}`", fontsize=9)
+        ax.legend(fontsize=7)
+    np.atleast_1d(axes)[0].set_ylabel("%")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def ablation_bars(stats: Stats, readings: tuple[str, ...], metrics: tuple[str, ...], title: str,
+                  path: Path) -> Path:
+    """Grouped bars: each metric per value of a categorical setting, one panel per reading."""
+    values = list(stats)
+    width = 0.8 / len(values)
+    x = np.arange(len(metrics))
+    fig, axes = plt.subplots(1, len(readings), figsize=(5 * len(readings), 3.5), sharey=True, layout="constrained")
+    for ax, reading in zip(np.atleast_1d(axes), readings):
+        for i, value in enumerate(values):
+            means, ses = zip(*(stats[value][(reading, m)] for m in metrics))
+            ax.bar(x + (i - (len(values) - 1) / 2) * width, means, width, yerr=ses, capsize=3, label=str(value))
+        ax.set_xticks(x, [m.upper() for m in metrics])
+        ax.axhline(0, color="black", linewidth=0.5)
+        ax.set_title(f"diagonal `{reading}`", fontsize=9)
+        ax.legend(fontsize=7)
+    np.atleast_1d(axes)[0].set_ylabel("%")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def tokens_and_success(groups: dict[str, list[RunResults]], title: str, path: Path) -> Path:
+    """Per task: the trained share of its active tokens and its final success, per variant (mean over runs)."""
+    from t2s.report.summary import trainable_tokens
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.5), layout="constrained")
+    width = 0.8 / len(groups)
+    for i, (name, runs) in enumerate(groups.items()):
+        shares = np.mean([[100 * t["trainable_of_active"] for t in trainable_tokens(r)["per_task"]] for r in runs], 0)
+        success = np.mean([[100 * r.matrix()[m][m] for m in range(r.finished_tasks)] for r in runs], 0)
+        tasks = np.arange(1, len(shares) + 1)
+        left.plot(tasks, shares, marker="o", label=name)
+        right.bar(tasks + (i - (len(groups) - 1) / 2) * width, success, width, label=name)
+    left.set_xlabel("task")
+    left.set_ylabel("trained % of active tokens")
+    left.set_ylim(0, 105)
+    right.set_xlabel("task")
+    right.set_ylabel("success % (final diagonal)")
+    right.set_ylim(0, 105)
+    for ax in (left, right):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -12,6 +12,9 @@ from t2s.files import write_text
 from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RunResults
 from t2s.report import plots
+from t2s.report.ablations import ablations_md
+from t2s.report.paper import NOTE as PAPER_NOTE
+from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.summary import DIAG_MEANINGS, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
@@ -36,25 +39,45 @@ def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None
 
 
 def table_one(runs: list[RunResults], diag: str) -> str:
-    """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs."""
+    """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs; after
+    each algorithm's rows, the paper's numbers for it (``t2s.report.paper``)."""
     groups: dict[tuple[str, str], list[tuple]] = defaultdict(list)
+    base: dict[str, str] = {}  # row label -> the algorithm it runs
     profiles = {run.config.get("profile") for run in runs}
     for run in runs:  # runs of other options or profiles are other rows, never averaged together
         row = run.label + (f" · {run.config.get('profile')}" if len(profiles) > 1 else "")
         groups[(row, run.suite)].append(_row_metrics(run, diag))
+        base[row] = run.algo
     suites = sorted({s for _, s in groups}, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else 9, s))
-    algos = sorted({a for a, _ in groups})
+    rows = sorted(base, key=lambda r: (base[r], r))
     header = "| algorithm | " + " | ".join(f"{s} FWT ↑ | NBT ↓ | AUC ↑" for s in suites) + " |"
     lines = [header, "|---|" + "---|---|---|" * len(suites)]
-    for algo in algos:
+    for i, row in enumerate(rows):
         cells = []
         for suite in suites:
-            rows = groups.get((algo, suite), [])
-            cells += [_mean_se([r[i] for r in rows]) for i in range(3)] if rows else ["", "", ""]
-            if rows:
-                cells[-3] += f" (n={len(rows)})" if len(rows) > 1 else ""
-        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+            found = groups.get((row, suite), [])
+            cells += [_mean_se([r[i] for r in found]) for i in range(3)] if found else ["", "", ""]
+            if found:
+                cells[-3] += f" (n={len(found)})" if len(found) > 1 else ""
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        last_of_algo = i + 1 == len(rows) or base[rows[i + 1]] != base[row]
+        if last_of_algo and base[row] in TABLE_I:
+            paper = [cell for suite in suites for cell in paper_cells(base[row], suite)]
+            lines.append(f"| *paper: {base[row]}* | " + " | ".join(f"*{c}*" for c in paper) + " |")
     return "\n".join(lines)
+
+
+def _ledger_md(run_dirs: list[Path], runs: list[RunResults]) -> list[str]:
+    """Where each run's time went: what a sweep's cells cost, for planning the next one."""
+    lines = ["| run | training min | evaluation min | evaluations rolled out | copied | total min |",
+             "|---|---|---|---|---|---|"]
+    for run_dir, run in zip(run_dirs, runs):
+        ledger = run.time_ledger()
+        lines.append(f"| `{run_dir}` | {ledger['training_s'] / 60:.1f} | {ledger['evaluation_s'] / 60:.1f} | "
+                     f"{ledger['rolled_out']} | {ledger['copied']} | "
+                     f"{(ledger['training_s'] + ledger['evaluation_s']) / 60:.1f} |")
+    return ["## Time ledger", "", "Summed from each run's stored timings (across resumed sessions too).", "",
+            *lines, ""]
 
 
 def _matrix_md(run: RunResults) -> str:
@@ -147,7 +170,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         "--diag`); the off-diagonal entries are always the evaluations after each task was finished. NBT "
         "averages tasks 1..M−1; mean ± standard error where several runs share suite, algorithm, its "
         "options and profile. "
-        "Multitask rows give the mean final success in the FWT column (no transfer metrics).", "",
+        "Multitask rows give the mean final success in the FWT column (no transfer metrics). " + PAPER_NOTE, "",
     ]
     for diag in DIAGS:
         parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(runs, diag), ""]
@@ -180,10 +203,13 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                       "T2S: a task's j tokens (key + value each) are its active parameters; its output lies in "
                       "the span of its j value tokens. The `nn.Linear` twin of the baselines, same sizes. Policy "
                       f"config `{policy}`.", "", *table, ""]
+    parts += ablations_md(runs, out)
+    parts += _ledger_md(run_dirs, runs)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
     records = [run_record(d, r) for d, r in zip(run_dirs, runs)]
-    write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS}, indent=1) + "\n")
+    write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
+                                                        "paper_table_i": TABLE_I}, indent=1) + "\n")
     return path
 
 

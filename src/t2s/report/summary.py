@@ -76,6 +76,7 @@ def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
         "episodes_per_evaluation": config.get("eval", {}).get("episodes"),
         "metrics": None if run.joint else metrics_by_diag(run),
         "mean_final_success": run.final_success(),
+        "time": run.time_ledger(),
     }
     tokens = trainable_tokens(run)
     if tokens is not None:

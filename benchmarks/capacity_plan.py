@@ -1,0 +1,98 @@
+"""Capacity plan: what the paper's whole grid costs, from the costs finished runs measured.
+
+Reads finished run directories (their results.json: seconds per training epoch, seconds per
+rolled-out evaluation episode, evaluations rolled out or copied) and projects the wall time
+of the grid — 3 suites × 7 methods × 3 seeds, plus the paper's ablations on one suite (μ 0.1
+and 0.5, task-id guidance, naive per-task tokens, one shuffled order; 3 seeds each) — on one
+machine like the measuring one and on N Ray nodes of that size (one cell per node at a time,
+cells independent: ``t2s sweep --ray``).
+
+Each algorithm's cell costs what its measured run cost; an algorithm without a measured run
+is projected from the SEQUENTIAL run (same evaluations, none copied) and says so in the
+table. Writes benchmarks/results/capacity_plan.md.
+
+Run:  .venv/bin/python benchmarks/capacity_plan.py RUN_DIR [RUN_DIR ...] [--nodes 1,4,16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+from pathlib import Path
+
+from t2s.lifelong.results import RunResults
+
+RESULTS = Path(__file__).resolve().parent / "results"
+METHODS = ("sequential", "ewc", "er", "packnet", "multitask", "m2distill", "lotus", "t2s")
+SUITES, SEEDS = 3, 3
+ABLATION_T2S_CELLS = 5 * SEEDS  # μ 0.1, μ 0.5, task-id guidance, naive tokens, a shuffled order
+
+
+def cell_cost(run: RunResults) -> dict[str, float]:
+    """Hours of one finished run: training, evaluation, and their sum; plus the unit costs."""
+    ledger = run.time_ledger()
+    epochs = sum(len(task) for task in run.train)
+    rolled = [e for e in run.evaluations if e.reused_from is None]
+    episodes = sum(e.episodes for e in rolled)
+    return {"train_h": ledger["training_s"] / 3600, "eval_h": ledger["evaluation_s"] / 3600,
+            "total_h": (ledger["training_s"] + ledger["evaluation_s"]) / 3600,
+            "s_per_epoch": ledger["training_s"] / max(epochs, 1),
+            "s_per_episode": ledger["evaluation_s"] / max(episodes, 1),
+            "rolled_out": ledger["rolled_out"], "copied": ledger["copied"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--nodes", default="1,4,16")
+    args = parser.parse_args()
+    runs = [RunResults.load(d) for d in args.runs]
+    unfinished = [str(d) for d, r in zip(args.runs, runs) if r.finished_tasks < len(r.task_ids)]
+    if unfinished:
+        raise SystemExit(f"unfinished runs: {', '.join(unfinished)}")
+    measured = {r.algo: (d, r, cell_cost(r)) for d, r in zip(args.runs, runs)}
+    if "sequential" not in measured:
+        raise SystemExit("give a finished SEQUENTIAL run: the unmeasured methods are projected from it")
+    rows, per_method = [], {}
+    for method in METHODS:
+        if method in measured:
+            run_dir, run, cost = measured[method]
+            source = f"measured: `{run_dir}` ({run.suite}, profile {run.config['profile']})"
+        else:
+            cost = measured["sequential"][2]
+            source = "projected: SEQUENTIAL's cost (not measured yet)"
+        per_method[method] = cost["total_h"]
+        rows.append(f"| {method} | {cost['s_per_epoch']:.1f} | {cost['s_per_episode']:.1f} | {cost['rolled_out']} | "
+                    f"{cost['copied']} | {cost['train_h']:.2f} | {cost['eval_h']:.2f} | {cost['total_h']:.2f} | "
+                    f"{source} |")
+    table_cells = {m: SUITES * SEEDS for m in METHODS}
+    grid_h = sum(per_method[m] * n for m, n in table_cells.items()) + per_method["t2s"] * ABLATION_T2S_CELLS
+    cells = sum(table_cells.values()) + ABLATION_T2S_CELLS
+    longest = max(per_method.values())
+    nodes = [int(n) for n in args.nodes.split(",")]
+    plan = [f"| {n} | {max(grid_h / n, longest):.0f} h ({max(grid_h / n, longest) / 24:.1f} days) |" for n in nodes]
+    lines = [
+        "# Capacity plan: the paper's grid from measured costs", "",
+        f"Machine of the measured runs: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
+        "(a cell uses both: 2 env workers and the policy). Command: `.venv/bin/python benchmarks/capacity_plan.py "
+        + " ".join(str(d) for d in args.runs) + f" --nodes {args.nodes}`.", "",
+        "One cell = one lifelong run of one suite (10 tasks), laptop profile:", "",
+        "| method | s / epoch | s / episode | evaluations rolled out | copied | training h | evaluation h | "
+        "cell h | source |", "|---|---|---|---|---|---|---|---|---|", *rows, "",
+        f"The grid: {SUITES} suites × {len(METHODS)} methods × {SEEDS} seeds = {SUITES * len(METHODS) * SEEDS} "
+        f"cells, plus {ABLATION_T2S_CELLS} T2S ablation cells on one suite = {cells} cells, "
+        f"{grid_h:.0f} cell-hours. Wall time on N nodes of this size (one cell per node at a time; never less "
+        f"than the longest cell, {longest:.1f} h):", "",
+        "| nodes | wall time |", "|---|---|", *plan, "",
+        "Evaluation dominates every method that changes its weights for every task: all its evaluations are "
+        "rolled out. T2S's earlier tasks' tokens are frozen, so their later evaluations repeat the first one "
+        "exactly and are copied (`eval.reuse_identical`).",
+    ]
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "capacity_plan.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
