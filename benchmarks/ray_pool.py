@@ -4,7 +4,9 @@ The same evaluation as ``rollout.py``'s ``eval_2_workers`` (libero_goal task 8, 
 acting as the 10th task, each env encoding its two cameras) with ``EnvPool(backend=...)``
 ``process`` and ``ray`` (a Ray instance started in the child, as many CPUs as envs, so each
 env is an actor on this machine), each in a fresh process, alternated, medians of ``--reps``.
-What Ray adds per step is a task call and its object transfer instead of a pipe message.
+As in a run's evaluation without videos, a step returns the features, not the images
+(``EnvSpec(images=False)``). What Ray adds per step is an actor call and its reply instead
+of a pipe message, and its own daemons (GCS, raylet) on the same cores.
 
 Writes benchmarks/results/ray_pool.md.
 
@@ -35,7 +37,8 @@ def main() -> None:
     rates: dict[str, list[float]] = {b: [] for b in BACKENDS}
     for rep in range(args.reps):
         for backend in BACKENDS:
-            r = run_child("evaluation", args, ROOT / "src", steps=args.steps, workers=args.workers, backend=backend)
+            r = run_child("evaluation", args, ROOT / "src", steps=args.steps, workers=args.workers, backend=backend,
+                          images=False)
             rates[backend].append(r["steps_per_s"])
         print(f"rep {rep + 1}/{args.reps}:", {b: round(v[-1], 2) for b, v in rates.items()}, flush=True)
     med = {b: statistics.median(v) for b, v in rates.items()}
@@ -44,7 +47,7 @@ def main() -> None:
         "# Ray env-pool overhead: evaluation envs as processes vs as Ray actors", "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; load average at start "
         f"{load}. {args.suite} task {args.task}, {args.workers} envs, {args.steps} steps each, two 128×128 "
-        "cameras encoded in each env, laptop T2S acting in the main process.",
+        "cameras encoded in each env (features sent, not images), laptop T2S acting in the main process.",
         f"Command: `.venv/bin/python benchmarks/ray_pool.py --suite {args.suite} --task {args.task} "
         f"--reps {args.reps} --steps {args.steps} --workers {args.workers}`; each variant in a fresh process, "
         f"alternated, medians of {args.reps}.", "",

@@ -86,7 +86,8 @@ def _loop(env, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False, backend: str = "") -> dict:
+def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False, backend: str = "",
+               images: bool | None = None) -> dict:
     """Steps/s of ``workers`` envs running ``steps`` steps each, using only the API that the
     baseline commit has too (its PolicyActor was no context manager). ``backend="ray"``: the
     envs are Ray actors of a Ray instance started here, ``workers`` CPUs (benchmarks/ray_pool.py)."""
@@ -111,6 +112,8 @@ def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = 
 
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     pool_args = (backend,) if backend else ()  # the baseline's EnvPool takes no backend
+    if images is not None:  # nor does its EnvSpec take images
+        extra["images"] = images
     with EnvPool(EnvSpec(suite, task, vision="pooled", **extra), workers, *pool_args) as pool:
         rates = []
         for measured_steps in (5, steps):  # a short warm-up evaluation, then the measured one

@@ -100,6 +100,22 @@ def test_workers_send_the_features_of_the_images_they_send():
     np.testing.assert_allclose(obs["features"], direct, rtol=1e-3, atol=1e-3)  # fp16, as the cache
 
 
+def test_without_images_a_step_sends_the_same_features_and_no_frames():
+    states = evaluation_init_states(SMALL_SUITE, SMALL_TASK)
+    seen = {}
+    for images in (True, False):
+        recorder = Recorder()
+        spec = EnvSpec(SMALL_SUITE, SMALL_TASK, image_size=SMALL_SIZE, vision="pooled", images=images)
+        with EnvPool(spec, workers=1) as pool:
+            pool.evaluate(recorder, states, [0], max_steps=2, seed=0)
+        seen[images] = recorder.first[0]
+    assert "agentview_rgb" in seen[True] and not {"agentview_rgb", "eye_in_hand_rgb"} & set(seen[False])
+    np.testing.assert_array_equal(seen[False]["features"], seen[True]["features"])
+    np.testing.assert_array_equal(seen[False]["joint_states"], seen[True]["joint_states"])
+    with pytest.raises(T2SError, match="needs vision"):
+        EnvSpec(SMALL_SUITE, SMALL_TASK, images=False)
+
+
 def test_step_timer_charges_every_part_and_changes_no_result():
     """Profiling wraps the simulator's calls; the states it steps through are the same."""
     state = evaluation_init_states(SMALL_SUITE, SMALL_TASK)[0]

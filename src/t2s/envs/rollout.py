@@ -45,6 +45,8 @@ POLICY_OBS = (*CAMERAS, "joint_states", "gripper_states")
 class EnvSpec:
     """What a worker builds. ``vision``: the feature form (``VisionEncoder``) the worker
     encodes its two cameras into, next to the images; None sends images only.
+    ``images=False`` (with ``vision``): the features travel without the images, which are
+    12× their size, for an evaluation that records no video.
 
     Encoding in the workers runs it in parallel: in the main process it was the largest
     part of each step (4 images ≈ 30 ms against ≈ 6 ms for the policy on 2 envs).
@@ -57,6 +59,11 @@ class EnvSpec:
     vision: str | None = None
     #: time each part of every step (``t2s.envs.step_timing``; ``EnvPool.step_breakdown``)
     profile: bool = False
+    images: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.images and self.vision is None:
+            raise T2SError("EnvSpec(images=False) needs vision=...: a step would send the policy nothing to see")
 
 
 @dataclass
@@ -105,6 +112,7 @@ class EnvServer:
         self.env = make_env(spec.suite, spec.task_id, cameras=True, image_size=spec.image_size,
                             render_profile=spec.render_profile)
         self.encoder = _worker_encoder(spec)
+        self.images = spec.images
         self.timer = StepTimer(self.env) if spec.profile else None
 
     def handle(self, kind: str, payload: Any) -> tuple[str, Any]:
@@ -121,6 +129,9 @@ class EnvServer:
             sent = {k: np.asarray(obs[OBS_SOURCES[k]]) for k in POLICY_OBS}
             if self.encoder is not None:
                 sent["features"] = self.encoder(sent, self.timer)
+                if not self.images:
+                    for camera in CAMERAS:
+                        del sent[camera]
             success = self.env.success()
             timings = None
             if self.timer is not None:

@@ -99,7 +99,8 @@ class RolloutEvaluator:
         from t2s.envs.rollout import EnvPool, EnvSpec
 
         f = next(f for f in self.features.values() if f.task_id == task_id)
-        spec = EnvSpec(self.suite, task_id, f.meta["image_size"][0], f.render_profile, self.config.policy.visual)
+        spec = EnvSpec(self.suite, task_id, f.meta["image_size"][0], f.render_profile, self.config.policy.visual,
+                       images=self.video is not None)  # the policy reads features; videos need the frames
         if self.pool is None or self.pool.spec != spec:
             self.close()
             self.pool = EnvPool(spec, min(self.workers, episodes), self.config.eval.backend)
