@@ -39,9 +39,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+#: A cluster of this machine's loopback, for tests: no token authentication (Ray turns it on
+#: for every cluster started after any local Ray wrote ~/.ray/auth_token, and then a node
+#: started with `ray start --address` is refused), no usage report.
+CLUSTER_ENV = {"RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0"}
+
+
 def _ray(*args: str) -> None:
-    subprocess.run([RAY, *args], check=True, capture_output=True, timeout=180,
-                   env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    done = subprocess.run([RAY, *args], capture_output=True, text=True, timeout=180, env={**os.environ, **CLUSTER_ENV})
+    assert done.returncode == 0, f"ray {' '.join(args)} failed:\n{done.stderr[-2000:]}"
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +55,8 @@ def cluster():
     """A head node and a second node (resource ``second``), one CPU each, stopped afterwards."""
     port, second_port = _free_port(), _free_port()
     address = f"127.0.0.1:{port}"
+    saved = {name: os.environ.get(name) for name in CLUSTER_ENV}
+    os.environ.update(CLUSTER_ENV)  # this process and the sweeps it starts join the cluster alike
     _ray("start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "1",
          "--include-dashboard=false", "--disable-usage-stats")
     try:
@@ -65,6 +73,11 @@ def cluster():
         ray.shutdown()
         os.environ.pop("RAY_ADDRESS", None)
         subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=180)
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 @pytest.fixture(scope="module")

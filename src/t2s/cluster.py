@@ -44,8 +44,8 @@ def connect(address: str = "auto") -> Any:
     try:
         ray.init(address=address, runtime_env={"env_vars": env} if env else None, log_to_driver=False,
                  logging_level="ERROR")
-    except (ConnectionError, ValueError, RuntimeError) as err:
-        raise T2SError(f"cannot join a Ray cluster at {address!r} ({err}); start one with "
+    except (ConnectionError, ValueError, RuntimeError, ray.exceptions.RayError) as err:
+        raise T2SError(f"cannot join a Ray cluster at {address!r} ({str(err).splitlines()[0]}); start one with "
                        "`ray start --head` (then other machines: `ray start --address HEAD:6379`) "
                        "or give its address, e.g. --ray 10.0.0.1:6379") from None
     return ray

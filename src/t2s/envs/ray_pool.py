@@ -16,7 +16,7 @@ from typing import Any
 
 from t2s import T2SError
 from t2s.cluster import connect
-from t2s.envs.rollout import EnvServer, EnvSpec
+from t2s.envs.rollout import EnvServer, EnvSpec, Worker
 
 CPUS_PER_ENV = 1
 START_TIMEOUT_S = 600  # building an env on a busy node takes a minute; a full cluster never answers
@@ -33,8 +33,8 @@ class _EnvActor:
         return self.server.handle(kind, payload)
 
 
-class RayWorker:
-    """One env actor with the interface of ``t2s.envs.rollout.ProcessWorker``."""
+class RayWorker(Worker):
+    """One env actor, a ``t2s.envs.rollout.Worker`` as the env processes are."""
 
     def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
@@ -78,14 +78,6 @@ class RayWorker:
         except self._ray.exceptions.RayError as err:
             reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             return "error", f"worker died (Ray actor: {reason})"
-
-    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
-        self.send(kind, payload)
-        return self.receive()
-
-    def restart(self) -> None:
-        self.close()
-        self._start()
 
     def close(self) -> None:
         self._ray.kill(self.actor)

@@ -184,13 +184,34 @@ def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray], StepTimer
     return encode
 
 
-class ProcessWorker:
-    """One env process; ``call`` returns its answer, or ``("error", reason)`` if it died.
+class Worker:
+    """What ``EnvPool`` needs of a worker backend: ``send``/``receive``/``close`` and ``_start``,
+    a ``handle`` to wait on while a request is out, and ``wait(handles)``: those of them that
+    are ready. A dead worker's ``receive`` answers ``("error", reason)``."""
 
-    A worker backend offers ``send``/``receive``/``call``/``restart``/``close``, a ``handle``
-    to wait on while a request is out, and ``wait(handles)``: those of them that are ready.
-    (``t2s.envs.ray_pool.RayWorker`` is the other.)
-    """
+    def _start(self) -> None:
+        raise NotImplementedError
+
+    def send(self, kind: str, payload: Any) -> None:
+        raise NotImplementedError
+
+    def receive(self) -> tuple[str, Any]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
+        self.send(kind, payload)
+        return self.receive()
+
+    def restart(self) -> None:
+        self.close()
+        self._start()
+
+
+class ProcessWorker(Worker):
+    """One env process (``t2s.envs.ray_pool.RayWorker`` is the other backend)."""
 
     def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
@@ -226,14 +247,6 @@ class ProcessWorker:
             self.conn.send((kind, payload))
         except (BrokenPipeError, OSError):
             pass  # the pipe is closed: receive() reports the death
-
-    def call(self, kind: str, payload: Any) -> tuple[str, Any]:
-        self.send(kind, payload)
-        return self.receive()
-
-    def restart(self) -> None:
-        self.close()
-        self._start()
 
     def close(self) -> None:
         if self.process.is_alive():
@@ -271,7 +284,7 @@ class EnvPool:
 
     def __init__(self, spec: EnvSpec, workers: int, backend: str = "process") -> None:
         self.spec = spec
-        self.workers: list[Any] = []
+        self.workers: list[Worker] = []
         self._seconds: dict[str, float] = {}  # EnvSpec.profile: time per part, summed over steps
         self._timed_steps = 0
         worker = _worker_class(backend)

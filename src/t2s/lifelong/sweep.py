@@ -304,28 +304,6 @@ def _record_failure(run_dir: Path, error: BaseException) -> None:
     write_text(run_dir / FAILED_FILE, json.dumps({"returncode": None, "reason": reason}) + "\n")
 
 
-def _record_outcome(run_dir: Path, returncode: int) -> None:
-    """``failed.json`` with the error's last line for a failed cell; none for a finished one."""
-    failed = run_dir / FAILED_FILE
-    if returncode == 0:
-        failed.unlink(missing_ok=True)
-        return
-    lines = [line.strip() for line in (run_dir / LOG_FILE).read_text(errors="replace").splitlines() if line.strip()]
-    starts = [i for i, line in enumerate(lines) if line.startswith("error:")]  # t2s's message, maybe wrapped
-    # t2s's message (maybe wrapped over lines), else a crash's last traceback line
-    reason = " ".join(lines[starts[-1]:]) if starts else (lines[-1] if lines else f"exit status {returncode}")
-    write_text(failed, json.dumps({"returncode": returncode, "reason": reason}) + "\n")
-
-
-def _record_failure(run_dir: Path, error: BaseException) -> None:
-    """``failed.json`` for a cell whose host failed it (not its own run): why, in a line."""
-    cause = getattr(error, "cause", None) or error  # Ray wraps the task's own exception
-    text = str(cause).strip().splitlines()
-    reason = text[-1] if isinstance(cause, T2SError) is False and text else " ".join(text) or type(cause).__name__
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_text(run_dir / FAILED_FILE, json.dumps({"returncode": None, "reason": reason}) + "\n")
-
-
 def finished_runs(out: Path) -> list[Path]:
     """The run directories of the sweep's finished cells, in the spec's order."""
     return [Path(out) / c.name for c in load_spec(out).cells() if cell_status(out, c).state == "done"]
