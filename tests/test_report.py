@@ -41,6 +41,11 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
     return tmp / name
 
 
+def _run_sections(text: str) -> list[str]:
+    """The report's per-run sections, in order."""
+    return [part for part in text.split("\n## ")[1:] if ", seed " in part.splitlines()[0]]
+
+
 def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     runs = [
         _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True),
@@ -52,7 +57,7 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     # FWT: seeds 0 and 1 give 85 and 65 -> mean 75, standard error 10; NBT 0 for both
     assert "| t2s | 75.0 ± 10.0 (n=2) | 0.0 ± 0.0 | " in text
     assert "| sequential | 90.0 | 80.0 | 70.0 |" in text  # AUC: mean((90+10)/2, 90)
-    sections = text.split("\n## ")[1:]
+    sections = _run_sections(text)
     assert "Training 4 min; evaluation 4 min for the 4 evaluations rolled out; 1 of 5 evaluations were copied" \
         in sections[0]
     assert "Training 4 min; evaluation 5 min for the 5 evaluations rolled out." in sections[2]
@@ -68,7 +73,7 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
 def test_report_states_the_no_forgetting_audit_and_flags_a_failed_one(tmp_path: Path):
     kept = _run(tmp_path, "kept", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True, audit={"1": True})
     broken = _run(tmp_path, "broken", "t2s", 1, [[0.8], [0.2, 0.9]], tokens=True, audit={"1": False})
-    sections = write_report([kept, broken], tmp_path / "report").read_text().split("\n## ")[1:]
+    sections = _run_sections(write_report([kept, broken], tmp_path / "report").read_text())
     assert "bit-identical after tasks 2" in sections[0] and "FAILED" not in sections[0]
     assert "audit FAILED" in sections[1] and "task(s) [2]" in sections[1]
 
@@ -180,3 +185,20 @@ def test_ablations_compare_runs_that_differ_in_one_setting_with_a_table_and_a_fi
                  "ablation_libero_goal_order"):
         png = tmp_path / "report" / f"{name}.png"
         assert f"({png.name})" in section and mpimg.imread(png).shape[0] > 100
+
+
+def test_sanity_checks_mark_what_holds_and_what_contradicts_the_paper(tmp_path: Path):
+    runs = [_run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]]),   # NBT 80
+            _run(tmp_path, "er", "er", 0, [[0.6], [0.5, 0.6]]),            # NBT 10, FWT 60
+            _run(tmp_path, "ewc", "ewc", 0, [[0.9], [0.9, 0.9]]),          # NBT 0, FWT 90: beats er
+            _run(tmp_path, "mu", "t2s", 0, [[0.0], [0.0, 0.0]], options={"mu": 0.5})]  # an ablation: left out
+    text = write_report(runs, tmp_path / "report").read_text()
+    section = text.split("## Sanity checks")[1].split("\n## ")[0]
+    assert "- ✓ er forgets less than sequential: NBT 10.0 vs 80.0" in section
+    # the paper (libero_goal): er's NBT 36 ± 1 beats ewc's 48 ± 3, its AUC 47 beats 6; ewc's FWT 32 is below er's 53
+    assert "- ✗ paper: er better than ewc on FWT (53 vs 32); here 60.0 vs 90.0" in section
+    assert "- ✗ paper: er better than ewc on NBT (36 vs 48); here 10.0 vs 0.0" in section
+    assert "- ✗ paper: sequential better than ewc on FWT (55 vs 32); here 90.0 vs 90.0" in section  # a tie is no order
+    assert "- ✓ paper: er better than sequential on NBT (36 vs 70); here 10.0 vs 80.0" in section
+    assert "er better than sequential on FWT" not in section and "sequential better than er on FWT" not in section
+    assert "t2s" not in section and "multitask" not in section

@@ -12,8 +12,13 @@ cells. A cell runs as its own ``t2s run`` process (``--resume`` when it has begu
 crash in one cell fails that cell alone, with its reason kept in ``failed.json``, and the
 others go on; rerunning the sweep continues every unfinished cell and skips finished ones.
 ``--grid name=v1,v2`` adds cells only for algorithms that take option ``name``;
-``--each-task`` makes one one-task run per task id (single-task success, task by task). A
-cell is running when its run directory's lock is held (``t2s.files.directory_lock``).
+``--orders default,shuffle:0`` adds a cell per task order; ``--each-task`` makes one one-task
+run per task id (single-task success, task by task). A cell is running when its run
+directory's lock is held (``t2s.files.directory_lock``).
+
+Cells run here, ``max_parallel`` at a time (threads, each waiting on its cell's process), or
+with ``ray`` as Ray tasks on a cluster (``t2s.cluster``): a task whose node dies is run again
+on another node and continues the cell from its results.json.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.results import RESULTS_FILE, RunResults
 
 SPEC_FILE, LOG_FILE, FAILED_FILE = "sweep.json", "log.txt", "failed.json"
+LOCK_WAIT_S = 120  # how long a retried cell waits for its lost attempt's process to let go
 
 
 @dataclass(frozen=True)
@@ -212,8 +218,6 @@ def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None 
     _record_outcome(run_dir, returncode)
     return returncode
 
-
-LOCK_WAIT_S = 120
 
 
 def _wait_for_unlock(run_dir: Path, timeout: float) -> None:

@@ -15,6 +15,7 @@ from t2s.report import plots
 from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
+from t2s.report.sanity import sanity_md
 from t2s.report.summary import DIAG_MEANINGS, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
@@ -174,6 +175,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     ]
     for diag in DIAGS:
         parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(runs, diag), ""]
+    parts += sanity_md(runs)
     for i, (run_dir, run) in enumerate(zip(run_dirs, runs)):
         name = f"{i + 1:02d}_{run.suite}_{run.algo}_seed{run.seed}"
         figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),

@@ -1,0 +1,78 @@
+"""The checks a reader of Table I makes first, made for them: does each number sit where the
+methods' design and the paper put it, and where not, say so.
+
+Per suite, under the ``final`` reading of the diagonal, means over a row's runs (seeds):
+
+- every replay, distillation or packing method forgets less than SEQUENTIAL (NBT);
+- Multitask, trained on every task at once, is the upper bound on mean final success;
+- every pair of methods the paper separates (means further apart than their two standard
+  errors) is in the paper's order, for FWT, NBT and AUC alike.
+
+A check that fails is listed with its numbers: a contradiction to look into, not a verdict.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from itertools import combinations
+
+from t2s.lifelong.results import RunResults
+from t2s.report.paper import TABLE_I
+from t2s.report.summary import metrics_by_diag
+
+FORGET_LESS = ("er", "packnet", "m2distill", "lotus", "t2s")
+INTRO = ("What a reader checks first, per suite, under the `final` reading (means over a row's seeds; rows with "
+         "options left out): replay, distillation, packing and T2S forget less than SEQUENTIAL; Multitask is the "
+         "upper bound on mean final success; every pair of methods the paper separates (means further apart than "
+         "their two standard errors) is in the paper's order. A ✗ is a contradiction to look into, with its numbers.")
+METRICS = (("fwt", "FWT", 1), ("nbt", "NBT", -1), ("auc", "AUC", 1))  # key, name, +1: higher is better
+
+
+def _means(runs: list[RunResults]) -> dict[str, dict[str, dict[str, float]]]:
+    """suite -> algorithm (option-free runs only) -> metric -> mean % (and ``final``: mean final success)."""
+    values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        if run.algo_options:  # a row with options is an ablation, not the method as the paper runs it
+            continue
+        row = values[(run.suite, run.algo)]
+        row["final"].append(100 * run.final_success())
+        metrics = None if run.joint else metrics_by_diag(run)["final"]
+        for key, _, _ in METRICS:
+            if metrics and metrics[key] is not None:
+                row[key].append(100 * metrics[key])
+    out: dict[str, dict[str, dict[str, float]]] = defaultdict(dict)
+    for (suite, algo), row in values.items():
+        out[suite][algo] = {k: sum(v) / len(v) for k, v in row.items() if v}
+    return out
+
+
+def sanity_md(runs: list[RunResults]) -> list[str]:
+    """The report's sanity section: one line per check that applies, ✓ or ✗ with the numbers."""
+    lines = []
+    for suite, algos in sorted(_means(runs).items()):
+        checks = []
+        seq = algos.get("sequential", {}).get("nbt")
+        for algo in FORGET_LESS:
+            nbt = algos.get(algo, {}).get("nbt")
+            if seq is not None and nbt is not None:
+                checks.append((nbt < seq, f"{algo} forgets less than sequential: NBT {nbt:.1f} vs {seq:.1f}"))
+        others = {a: v["final"] for a, v in algos.items() if a != "multitask"}
+        if "multitask" in algos and others:
+            best, top = max(others, key=others.get), algos["multitask"]["final"]
+            checks.append((top >= others[best], f"multitask is the upper bound on mean final success: {top:.1f} vs "
+                           f"the best other, {best}, {others[best]:.1f}"))
+        for a, b in combinations(sorted(a for a in algos if suite in TABLE_I.get(a, {})), 2):
+            for i, (key, name, better) in enumerate(METRICS):
+                (pa, sa), (pb, sb) = TABLE_I[a][suite][i], TABLE_I[b][suite][i]
+                if abs(pa - pb) <= sa + sb or key not in algos[a] or key not in algos[b]:
+                    continue
+                first, second = (a, b) if (pa - pb) * better > 0 else (b, a)
+                paper = {a: pa, b: pb}
+                ours = algos[first][key] - algos[second][key]
+                checks.append((ours * better > 0, f"paper: {first} better than {second} on {name} ({paper[first]:.0f} "
+                               f"vs {paper[second]:.0f}); here {algos[first][key]:.1f} vs {algos[second][key]:.1f}"))
+        if checks:
+            lines += [f"**{suite}**:", ""] + [f"- {'✓' if ok else '✗'} {text}" for ok, text in checks] + [""]
+    if not lines:
+        return []
+    return ["## Sanity checks", "", INTRO, "", *lines]
