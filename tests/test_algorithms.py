@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from conftest import SMALL_SUITE, SMALL_TASK, HashEvaluator, Interrupted
+from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import build_features
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
@@ -395,3 +396,19 @@ def test_the_gmm_monte_carlo_kl_matches_the_closed_form_for_one_gaussian():
     torch.manual_seed(0)
     assert float(algo.policy_divergence(old, new)) == pytest.approx(float(closed.mean()), rel=0.03)
     assert float(algo.policy_divergence(old, old)) == 0.0
+
+
+def test_evaluations_can_start_at_other_init_states_and_are_then_other_evaluations(data: Path, tmp_path: Path):
+    """``eval.first_state`` moves every evaluation of a run to states first_state.. (choosing a
+    setting on states no reported run rolls out); their fingerprints differ from state 0's."""
+    runs = {}
+    for first in (0, 20):
+        request = _request(data, tmp_path / f"from{first}", "sequential")
+        request = replace(request, config=request.config.with_overrides(eval={"first_state": first}))
+        run = LifelongRun.start(request, evaluator=HashEvaluator())
+        runs[first] = run.run()
+    shifted = runs[20].evaluations
+    assert all([r["episode"] for r in e.episode_results] == list(range(20, 20 + EPISODES)) for e in shifted)
+    assert {e.fingerprint for e in shifted}.isdisjoint({e.fingerprint for e in runs[0].evaluations})
+    with pytest.raises(T2SError, match="init states beyond the 50"):
+        profile("smoke").with_overrides(eval={"first_state": 49})

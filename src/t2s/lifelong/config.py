@@ -33,6 +33,7 @@ class TrainConfig:
     proprio_noise: float = 0.0
 
 
+LIBERO_INIT_STATES = 50  # evaluation init states per task, in every suite
 Selection = Literal["last", "libero"]
 Backend = Literal["process", "ray"]
 
@@ -65,9 +66,17 @@ class EvalConfig:
     # and the episode seeds are deterministic, so the rollouts would repeat exactly. Never
     # with a sampling head (its seed differs per evaluation) or while recording videos.
     reuse_identical: bool = True
+    # The first of the evaluation init states rolled out (``first_state`` … ``first_state +
+    # episodes − 1``; LIBERO's: 0). A setting chosen on runs with states no reported run rolls
+    # out (e.g. 20 with 10 episodes) is not chosen on the episodes it is reported on.
+    first_state: int = field(default=0, metadata=absent(0))
 
     def __post_init__(self) -> None:
         check_choices(self)
+        if self.first_state < 0 or self.first_state + self.episodes > LIBERO_INIT_STATES:
+            raise T2SError(f"eval.first_state={self.first_state} with eval.episodes={self.episodes} asks for init "
+                           f"states beyond the {LIBERO_INIT_STATES} every LIBERO task has: keep first_state + "
+                           f"episodes ≤ {LIBERO_INIT_STATES}")
 
 
 @dataclass(frozen=True)

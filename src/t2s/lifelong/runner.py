@@ -324,9 +324,10 @@ class LifelongRun:
             seconds=seconds, fingerprint=identity,
         )
 
-    def _job(self, after_task: int, epoch: int | None, task: int, first_state: int = 0,
+    def _job(self, after_task: int, epoch: int | None, task: int, first_state: int | None = None,
              episodes: int | None = None, seed: int | None = None) -> EvalJob:
         seed = self.config.seed if seed is None else seed
+        first_state = self.config.eval.first_state if first_state is None else first_state
         stage = "final" if epoch is None else f"epoch{epoch:03d}"
         return EvalJob(
             task=task, task_id=self.results.task_ids[task], language=self.features[task].language,
@@ -343,6 +344,8 @@ class LifelongRun:
                  e.episodes, e.max_steps, e.greedy, self.config.seed]
         if self.algo.policy.samples(e.greedy):
             parts.append(_sampling_seed(self.config.seed, after_task, epoch, task))
+        if e.first_state:  # absent from older runs' fingerprints, which all started at state 0
+            parts.append(("first_state", e.first_state))
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
     def _identical(self, identity: str) -> Evaluation | None:

@@ -186,7 +186,8 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         parts += [
             f"## {run.label} on {run.suite}, seed {run.seed}", "",
             f"Run `{run_dir}`; profile `{config['profile']}`, {config['train']['epochs']} epochs, "
-            f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps); "
+            f"{config['eval']['episodes']} episodes per evaluation (max {config['eval']['max_steps']} steps"
+            f"{_states(config['eval'])}); "
             f"each task ended with {_selection(config)}; "
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
             *[f"**Warning**: {message}." for message in run.warnings], *([""] if run.warnings else []),
@@ -213,6 +214,11 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")
     return path
+
+
+def _states(evaluation: dict) -> str:
+    first = evaluation.get("first_state", 0)
+    return f", init states {first}–{first + evaluation['episodes'] - 1}" if first else ""
 
 
 def _selection(config: dict) -> str:
