@@ -77,13 +77,15 @@ def main() -> None:
         f"Machine of the measured runs: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
         "(a cell uses both: 2 env workers and the policy). Command: `.venv/bin/python benchmarks/capacity_plan.py "
         + " ".join(str(d) for d in args.runs) + f" --nodes {args.nodes}`.", "",
-        "One cell = one lifelong run of one suite (10 tasks), laptop profile:", "",
+        "One cell = one lifelong run of one suite (10 tasks), laptop profile. Seconds are those the runs stored; "
+        "where a run shared the machine with other jobs (the SEQUENTIAL run below did, and its processes were "
+        "paused twice) they are an upper bound:", "",
         "| method | s / epoch | s / episode | evaluations rolled out | copied | training h | evaluation h | "
         "cell h | source |", "|---|---|---|---|---|---|---|---|---|", *rows, "",
         f"The grid: {SUITES} suites × {len(METHODS)} methods × {SEEDS} seeds = {SUITES * len(METHODS) * SEEDS} "
         f"cells, plus {ABLATION_T2S_CELLS} T2S ablation cells on one suite = {cells} cells, "
-        f"{grid_h:.0f} cell-hours. Wall time on N nodes of this size (one cell per node at a time; never less "
-        f"than the longest cell, {longest:.1f} h):", "",
+        f"{grid_h:.0f} cell-hours. Wall time on N nodes of this size (one cell per node at a time, cell-hours / N; "
+        f"never less than the longest cell, {longest:.1f} h):", "",
         "| nodes | wall time |", "|---|---|", *plan, "",
         "Evaluation dominates every method that changes its weights for every task: all its evaluations are "
         "rolled out. T2S's earlier tasks' tokens are frozen, so their later evaluations repeat the first one "
