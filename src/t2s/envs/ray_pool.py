@@ -12,6 +12,7 @@ An actor reserves ``CPUS_PER_ENV`` CPU of the cluster; an env that finds no room
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from t2s import T2SError
@@ -33,17 +34,24 @@ class _EnvActor:
         return self.server.handle(kind, payload)
 
 
+@functools.cache
+def _actor_class():
+    """``_EnvActor`` as a Ray actor class, made once per process."""
+    import ray
+
+    return ray.remote(num_cpus=CPUS_PER_ENV, max_restarts=0)(_EnvActor)
+
+
 class RayWorker(Worker):
     """One env actor, a ``t2s.envs.rollout.Worker`` as the env processes are."""
 
     def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
         self._ray = connect()
-        self._actor_class = self._ray.remote(num_cpus=CPUS_PER_ENV, max_restarts=0)(_EnvActor)
         self._start()
 
     def _start(self) -> None:
-        self.actor = self._actor_class.remote(self.spec)
+        self.actor = _actor_class().remote(self.spec)
         self._pending = self.actor.ready.remote()
         try:
             kind, payload = self._ray.get(self._pending, timeout=START_TIMEOUT_S)

@@ -10,16 +10,13 @@ paper's reading of the diagonal (``epoch1``) and the task's final weights (``fin
 
 from __future__ import annotations
 
-import math
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from t2s.lifelong.results import RunResults
 from t2s.report.plots import ablation_bars, mu_curve, tokens_and_success
-from t2s.report.summary import metrics_by_diag
+from t2s.report.summary import mean_se, metrics_by_diag
 
 READINGS = ("epoch1", "final")
 METRICS = ("fwt", "nbt", "auc")
@@ -53,13 +50,9 @@ def ablation_groups(runs: list[RunResults]) -> dict[tuple[str, str], dict[object
     return out
 
 
-def _stats(runs: list[RunResults], reading: str, metric: str) -> tuple[float, float]:
-    """Mean and standard error (%) of a metric over runs (nan where none can give it)."""
-    values = [100 * m[metric] for r in runs if (m := metrics_by_diag(r)[reading]) and m[metric] is not None]
-    if not values:
-        return math.nan, math.nan
-    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
-    return float(np.mean(values)), se
+def _stats(metrics: list[dict], reading: str, metric: str) -> tuple[float, float]:
+    """Mean and standard error (%) of a metric over runs' ``metrics_by_diag`` (nan where none gives it)."""
+    return mean_se([100 * m[reading][metric] for m in metrics if m[reading] and m[reading][metric] is not None])
 
 
 def ablations_md(runs: list[RunResults], out: Path, prefix: str = "ablation") -> list[str]:
@@ -69,8 +62,9 @@ def ablations_md(runs: list[RunResults], out: Path, prefix: str = "ablation") ->
         return []
     parts = ["## Ablations (T2S)", "", __doc__.split("\n\n")[1].replace("\n", " "), ""]
     for (suite, axis), by_value in groups.items():
-        stats = {v: {(reading, m): _stats(rs, reading, m) for reading in READINGS for m in METRICS}
-                 for v, rs in by_value.items()}
+        metrics = {v: [metrics_by_diag(r) for r in rs] for v, rs in by_value.items()}
+        stats = {v: {(reading, m): _stats(metrics[v], reading, m) for reading in READINGS for m in METRICS}
+                 for v in by_value}
         header = "| " + axis + " | runs | " + " | ".join(f"{m.upper()} ({r})" for r in READINGS for m in METRICS)
         lines = [header + " |", "|---|---|" + "---|" * (len(READINGS) * len(METRICS))]
         for value, rs in by_value.items():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -16,20 +15,17 @@ from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
-from t2s.report.summary import DIAG_MEANINGS, metrics_by_diag, run_record, trainable_tokens
+from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
 
 
 def _mean_se(values: list[float | None]) -> str:
-    values = [v for v in values if v is not None]
+    values = [100 * v for v in values if v is not None]
     if not values:
         return "–"
-    mean = 100 * sum(values) / len(values)
-    if len(values) == 1:
-        return f"{mean:.1f}"
-    var = sum((100 * v - mean) ** 2 for v in values) / (len(values) - 1)
-    return f"{mean:.1f} ± {math.sqrt(var / len(values)):.1f}"
+    mean, se = mean_se(values)
+    return f"{mean:.1f}" if len(values) == 1 else f"{mean:.1f} ± {se:.1f}"
 
 
 def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:

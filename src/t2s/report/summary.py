@@ -8,6 +8,7 @@ diagonal reading, and for T2S the trainable share of its tokens.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,17 @@ DIAG_MEANINGS = {
 }
 #: The T2S paper's claim, for the report to set beside ours.
 PAPER_TRAINABLE_TOKENS = 0.08
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (0 for a single value); nan, nan for none."""
+    if not values:
+        return math.nan, math.nan
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return mean, 0.0
+    var = sum((v - mean) ** 2 for v in values) / (len(values) - 1)
+    return mean, math.sqrt(var / len(values))
 
 
 def metrics_by_diag(run: RunResults) -> dict[str, dict[str, float | None] | None]:
