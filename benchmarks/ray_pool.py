@@ -4,9 +4,14 @@ The same evaluation as ``rollout.py``'s ``eval_2_workers`` (libero_goal task 8, 
 acting as the 10th task, each env encoding its two cameras) with ``EnvPool(backend=...)``
 ``process`` and ``ray`` (a Ray instance started in the child, as many CPUs as envs, so each
 env is an actor on this machine), each in a fresh process, alternated, medians of ``--reps``.
+``ray`` runs its actors as Ray starts every worker, at nice 15 (the raylet's
+``worker_niceness``); ``ray_nice0`` starts the same instance with ``RAY_worker_niceness=0``,
+so the env actors compete for the cores on equal terms with the process that acts;
+``process_ray_idle`` is the process pool with a Ray instance started beside it, idle: what
+Ray's daemons alone cost. ``--variants`` picks which run (default ``process,ray``).
 As in a run's evaluation without videos, a step returns the features, not the images
-(``EnvSpec(images=False)``). What Ray adds per step is an actor call and its reply instead
-of a pipe message, and its own daemons (GCS, raylet) on the same cores.
+(``EnvSpec(images=False)``). The steps go over a socket to each actor, not through Ray
+(``t2s.envs.ray_pool``); what Ray adds is its daemons (GCS, raylet) on the same cores.
 
 Writes benchmarks/results/ray_pool.md.
 
@@ -22,7 +27,14 @@ import statistics
 
 from rollout import RESULTS, ROOT, run_child
 
-BACKENDS = ("process", "ray")
+#: variant -> (EnvPool backend, extra environment of the child, whether the child starts Ray)
+VARIANTS = {
+    "process": ("process", {}, False),
+    "process_ray_idle": ("process", {}, True),
+    "ray": ("ray", {}, True),
+    "ray_nice0": ("ray", {"RAY_worker_niceness": "0"}, True),
+}
+QUIET_RAY = {"RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0"}  # no token file left in ~/.ray
 
 
 def main() -> None:
@@ -32,29 +44,31 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--steps", type=int, default=100, help="steps per env")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--variants", default="process,ray", help=f"comma-separated, of {', '.join(VARIANTS)}")
     args = parser.parse_args()
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
-    rates: dict[str, list[float]] = {b: [] for b in BACKENDS}
+    variants = {v: VARIANTS[v] for v in args.variants.split(",")}
+    rates: dict[str, list[float]] = {v: [] for v in variants}
     for rep in range(args.reps):
-        for backend in BACKENDS:
-            r = run_child("evaluation", args, ROOT / "src", steps=args.steps, workers=args.workers, backend=backend,
-                          images=False)
-            rates[backend].append(r["steps_per_s"])
+        for variant, (backend, env, start_ray) in variants.items():
+            r = run_child("evaluation", args, ROOT / "src", env={**QUIET_RAY, **env}, steps=args.steps,
+                          workers=args.workers, backend=backend, images=False, start_ray=start_ray)
+            rates[variant].append(r["steps_per_s"])
         print(f"rep {rep + 1}/{args.reps}:", {b: round(v[-1], 2) for b, v in rates.items()}, flush=True)
     med = {b: statistics.median(v) for b, v in rates.items()}
-    overhead = 1 - med["ray"] / med["process"]
+    overhead = {v: 1 - med[v] / med["process"] for v in variants if v != "process"}
     lines = [
         "# Ray env-pool overhead: evaluation envs as processes vs as Ray actors", "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; load average at start "
         f"{load}. {args.suite} task {args.task}, {args.workers} envs, {args.steps} steps each, two 128×128 "
         "cameras encoded in each env (features sent, not images), laptop T2S acting in the main process.",
         f"Command: `.venv/bin/python benchmarks/ray_pool.py --suite {args.suite} --task {args.task} "
-        f"--reps {args.reps} --steps {args.steps} --workers {args.workers}`; each variant in a fresh process, "
-        f"alternated, medians of {args.reps}.", "",
-        "| backend | env steps/s (all envs), median | runs | vs process |", "|---|---|---|---|",
-        *[f"| {b} | {med[b]:.2f} | {', '.join(f'{x:.1f}' for x in rates[b])} | {med[b] / med['process']:.2f}× |"
-          for b in BACKENDS], "",
-        f"Ray's overhead: {100 * overhead:.1f} % of the process pool's throughput.",
+        f"--reps {args.reps} --steps {args.steps} --workers {args.workers} --variants {args.variants}`; "
+        f"each variant in a fresh process, alternated, medians of {args.reps}.", "",
+        "| variant | env steps/s (all envs), median | runs | vs process |", "|---|---|---|---|",
+        *[f"| {v} | {med[v]:.2f} | {', '.join(f'{x:.1f}' for x in rates[v])} | {med[v] / med['process']:.2f}× |"
+          for v in variants], "",
+        *[f"Overhead of `{v}`: {100 * o:.1f} % of the process pool's throughput." for v, o in overhead.items()],
     ]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "ray_pool.md").write_text("\n".join(lines) + "\n")

@@ -87,10 +87,11 @@ def _loop(env, steps: int) -> float:
 
 
 def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = False, backend: str = "",
-               images: bool | None = None) -> dict:
+               images: bool | None = None, start_ray: bool = False) -> dict:
     """Steps/s of ``workers`` envs running ``steps`` steps each, using only the API that the
     baseline commit has too (its PolicyActor was no context manager). ``backend="ray"``: the
-    envs are Ray actors of a Ray instance started here, ``workers`` CPUs (benchmarks/ray_pool.py)."""
+    envs are Ray actors of a Ray instance started here, ``workers`` CPUs (benchmarks/ray_pool.py);
+    ``start_ray``: that instance is started whatever the backend, to weigh its mere presence."""
     import torch
     import torch.nn.functional as F
 
@@ -107,7 +108,7 @@ def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = 
         policy.add_task(t, F.normalize(base + 0.5 * torch.randn(384), dim=0))
     language = F.normalize(base, dim=0).numpy()
     extra = {"profile": True} if profile else {}
-    if backend == "ray":
+    if backend == "ray" or start_ray:
         import ray
 
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")

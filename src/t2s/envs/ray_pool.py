@@ -2,36 +2,60 @@
 
 Each actor hosts one ``EnvServer``, exactly what a worker process hosts, so the episodes
 are the same as with the process pool: the policy still acts in the calling process, one env
-at a time, from each episode's own sampling stream. An actor that dies (its node lost, a
-MuJoCo crash that takes the process down) fails its episode with the reason, and a new
-actor takes its place, as a dead worker process is replaced.
+at a time, from each episode's own sampling stream.
 
-An actor reserves ``CPUS_PER_ENV`` CPU of the cluster; an env that finds no room within
-``START_TIMEOUT_S`` is a clear error, not a hang.
+Ray places, starts, watches and kills the actors; the steps themselves do not go through
+Ray. An actor call costs 2.4 ms of latency and as much CPU, once per env step, which made
+evaluation 27 % slower than the process pool on 2 cores (benchmarks/results/ray_pool.md).
+So each actor listens on a TCP port of its node, the caller connects to it (an
+authenticated ``multiprocessing.connection``, a fresh key per actor), and every reset and
+step is one message each way over that socket, as over a worker process's pipe. The caller
+must reach the actors' nodes on any TCP port, as Ray's own workers do.
+
+An actor that dies (its node lost, a MuJoCo crash that takes the process down) fails its
+episode with the reason, and a new actor takes its place, as a dead worker process is
+replaced: a dead process closes its socket; a lost node is noticed by TCP keep-alive
+within ``KEEPALIVE_S``. An actor reserves ``CPUS_PER_ENV`` CPU of the cluster; an env that
+finds no room within ``START_TIMEOUT_S`` is a clear error, not a hang.
+
+Ray starts its workers at nice 15 unless a node is started with ``RAY_worker_niceness=0``:
+on a node shared with other work at nice 0, the env actors then get a small share of the
+cores (the README says how to start nodes).
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any
+import os
+import socket
+from multiprocessing import AuthenticationError
+from multiprocessing.connection import Client, Connection, Listener
 
 from t2s import T2SError
 from t2s.cluster import connect
-from t2s.envs.rollout import EnvServer, EnvSpec, Worker
+from t2s.envs.rollout import EnvSpec, Worker, serve_env
 
 CPUS_PER_ENV = 1
 START_TIMEOUT_S = 600  # building an env on a busy node takes a minute; a full cluster never answers
+KEEPALIVE_S = (10, 5, 3)  # idle seconds before probing, seconds between probes, probes: a lost node in 25 s
 
 
 class _EnvActor:
-    def __init__(self, spec: EnvSpec) -> None:
-        self.server = EnvServer(spec)
+    """Listens on its node from construction; ``serve`` takes the caller's connection and runs
+    the worker loop on it until the caller closes it."""
 
-    def ready(self) -> tuple[str, Any]:
-        return "ready", None
+    def __init__(self, authkey: bytes) -> None:
+        import ray
 
-    def handle(self, kind: str, payload: Any) -> tuple[str, Any]:
-        return self.server.handle(kind, payload)
+        self.listener = Listener((ray.util.get_node_ip_address(), 0), authkey=authkey)
+
+    def address(self) -> tuple[str, int]:
+        return self.listener.address
+
+    def serve(self, spec: EnvSpec) -> None:
+        conn = _tuned(self.listener.accept())
+        self.listener.close()
+        serve_env(spec, conn)
 
 
 @functools.cache
@@ -51,41 +75,58 @@ class RayWorker(Worker):
         self._start()
 
     def _start(self) -> None:
-        self.actor = _actor_class().remote(self.spec)
-        self._pending = self.actor.ready.remote()
+        authkey = os.urandom(32)
+        self.actor = _actor_class().remote(authkey)
         try:
-            kind, payload = self._ray.get(self._pending, timeout=START_TIMEOUT_S)
+            address = self._ray.get(self.actor.address.remote(), timeout=START_TIMEOUT_S)
         except self._ray.exceptions.GetTimeoutError:
             self._ray.kill(self.actor)
             raise T2SError(f"no Ray node took an evaluation env within {START_TIMEOUT_S} s: each needs "
                            f"{CPUS_PER_ENV} free CPU (`ray status` shows what is free); use fewer "
                            "eval.workers or more nodes") from None
         except self._ray.exceptions.RayError as err:
-            raise T2SError(f"the evaluation env for {self.spec} did not start on Ray (run `t2s envs check` on "
-                           f"that node):\n{err}") from None
-        self._pending = None
-
-    @property
-    def handle(self) -> Any:
-        return self._pending
-
-    @staticmethod
-    def wait(handles: list[Any]) -> list[Any]:
-        import ray
-
-        ready, _ = ray.wait(handles, num_returns=1)
-        return ready
-
-    def send(self, kind: str, payload: Any) -> None:
-        self._pending = self.actor.handle.remote(kind, payload)
-
-    def receive(self) -> tuple[str, Any]:
-        pending, self._pending = self._pending, None
+            raise T2SError(f"the evaluation env for {self.spec} did not start on Ray:\n{err}") from None
+        self.serving = self.actor.serve.remote(self.spec)
         try:
-            return self._ray.get(pending)
+            self.conn = _tuned(Client(address, authkey=authkey))
+        except (OSError, EOFError, AuthenticationError) as err:
+            self._ray.kill(self.actor)
+            raise T2SError(f"cannot reach the evaluation env's Ray actor at {address[0]}:{address[1]} ({err}): "
+                           "this machine must reach every Ray node on any TCP port") from None
+        kind, payload = self.receive()
+        if kind != "ready":
+            self.close()
+            raise T2SError(f"the evaluation env for {self.spec} did not start on Ray (run `t2s envs check` on "
+                           f"that node):\n{payload}")
+
+    def _death(self) -> str:
+        """Ray's word on why the actor is gone, if it has one within a few seconds."""
+        try:
+            self._ray.get(self.serving, timeout=5)
+        except self._ray.exceptions.GetTimeoutError:
+            pass
         except self._ray.exceptions.RayError as err:
-            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            return "error", f"worker died (Ray actor: {reason})"
+            lines = str(err).strip().splitlines()
+            return f"worker died (Ray actor: {lines[0] if lines else type(err).__name__})"
+        return "worker died (its Ray actor's connection broke)"
 
     def close(self) -> None:
+        try:
+            self.conn.send(("close", None))  # the env closes itself before the actor goes
+        except OSError:
+            pass
+        self.conn.close()
         self._ray.kill(self.actor)
+
+
+def _tuned(conn: Connection) -> Connection:
+    """Both ends: no Nagle delay on a step's reply (large ones go out in two writes), and
+    keep-alive probes, so a connection to a lost node breaks instead of waiting forever."""
+    with socket.socket(fileno=os.dup(conn.fileno())) as sock:  # the same socket, to set its options
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+        idle, interval, count = KEEPALIVE_S
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE, idle)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPINTVL, interval)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPCNT, count)
+    return conn

@@ -145,7 +145,9 @@ class EnvServer:
         self.env.close()
 
 
-def _worker(spec: EnvSpec, conn: Connection) -> None:
+def serve_env(spec: EnvSpec, conn: Connection) -> None:
+    """Build the spec's ``EnvServer`` and answer ``conn``'s requests until ``close``: the loop of
+    an evaluation worker at the far end of a pipe (a process) or of a socket (a Ray actor)."""
     try:
         server = EnvServer(spec)
     except Exception:  # noqa: BLE001 - reported to the main process, which decides
@@ -185,21 +187,34 @@ def _worker_encoder(spec: EnvSpec) -> Callable[[dict[str, np.ndarray], StepTimer
 
 
 class Worker:
-    """What ``EnvPool`` needs of a worker backend: ``send``/``receive``/``close`` and ``_start``,
-    a ``handle`` to wait on while a request is out, and ``wait(handles)``: those of them that
-    are ready. A dead worker's ``receive`` answers ``("error", reason)``."""
+    """An ``EnvServer`` (``serve_env``) at the other end of ``self.conn``: a pipe to a process
+    here, a socket to a Ray actor (``t2s.envs.ray_pool``). A backend says how the server is
+    started (``_start``), stopped (``close``) and why it is gone when the connection breaks
+    (``_death``); a dead worker's ``receive`` answers ``("error", reason)``."""
+
+    conn: Connection
 
     def _start(self) -> None:
         raise NotImplementedError
 
-    def send(self, kind: str, payload: Any) -> None:
-        raise NotImplementedError
-
-    def receive(self) -> tuple[str, Any]:
+    def _death(self) -> str:
         raise NotImplementedError
 
     def close(self) -> None:
         raise NotImplementedError
+
+    def send(self, kind: str, payload: Any) -> None:
+        """Hand the worker a request; a dead worker's answer is then ``receive``'s error."""
+        try:
+            self.conn.send((kind, payload))
+        except OSError:
+            pass  # the connection is closed: receive() reports the death
+
+    def receive(self) -> tuple[str, Any]:
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError):
+            return "error", self._death()
 
     def call(self, kind: str, payload: Any) -> tuple[str, Any]:
         self.send(kind, payload)
@@ -211,7 +226,7 @@ class Worker:
 
 
 class ProcessWorker(Worker):
-    """One env process (``t2s.envs.ray_pool.RayWorker`` is the other backend)."""
+    """One env process on this machine."""
 
     def __init__(self, spec: EnvSpec) -> None:
         self.spec = spec
@@ -220,40 +235,23 @@ class ProcessWorker(Worker):
     def _start(self) -> None:
         ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited GL or torch state
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker, args=(self.spec, child), daemon=True)
+        self.process = ctx.Process(target=serve_env, args=(self.spec, child), daemon=True)
         self.process.start()
         child.close()
         kind, payload = self.receive()
         if kind != "ready":
             raise T2SError(f"the evaluation env for {self.spec} did not start (run `t2s envs check`):\n{payload}")
 
-    @property
-    def handle(self) -> Connection:
-        return self.conn
-
-    @staticmethod
-    def wait(handles: list[Any]) -> list[Any]:
-        return wait(handles)
-
-    def receive(self) -> tuple[str, Any]:
-        try:
-            return self.conn.recv()
-        except (EOFError, OSError):
-            return "error", f"worker process died (exit code {self.process.exitcode})"
-
-    def send(self, kind: str, payload: Any) -> None:
-        """Hand the worker a request; a dead worker's answer is then ``receive``'s error."""
-        try:
-            self.conn.send((kind, payload))
-        except (BrokenPipeError, OSError):
-            pass  # the pipe is closed: receive() reports the death
+    def _death(self) -> str:
+        self.process.join(timeout=1)
+        return f"worker process died (exit code {self.process.exitcode})"
 
     def close(self) -> None:
         if self.process.is_alive():
             try:
                 self.conn.send(("close", None))
                 self.process.join(timeout=10)
-            except (BrokenPipeError, OSError):
+            except OSError:
                 pass
         if self.process.is_alive():
             self.process.kill()
@@ -288,7 +286,6 @@ class EnvPool:
         self._seconds: dict[str, float] = {}  # EnvSpec.profile: time per part, summed over steps
         self._timed_steps = 0
         worker = _worker_class(backend)
-        self._wait = worker.wait
         try:
             for _ in range(max(1, workers)):
                 self.workers.append(worker(spec))
@@ -383,8 +380,8 @@ class EnvPool:
         for slot in range(len(self.workers)):
             start(slot)
         while live:
-            ready = self._wait([self.workers[slot].handle for slot in live])
-            for slot in [s for s in sorted(live) if self.workers[s].handle in ready]:
+            ready = wait([self.workers[slot].conn for slot in live])
+            for slot in [s for s in sorted(live) if self.workers[s].conn in ready]:
                 kind, payload = self.workers[slot].receive()
                 live[slot]["steps"] += 1
                 if kind == "error":
