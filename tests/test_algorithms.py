@@ -25,6 +25,7 @@ from t2s.lifelong.algorithms.m2distill import M2Distill
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RunResults
 from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
+from t2s.lifelong.trainer import train_task
 from t2s.models.heads import GMMHead
 from t2s.seeding import stream_rng, stream_seed
 
@@ -114,12 +115,11 @@ def test_evaluating_a_task_leaves_the_weights_as_they_were(whole_runs, algo: str
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))
-def test_the_extra_loss_is_finite_and_the_run_records_its_cost(whole_runs, algo: str):
+def test_the_step_loss_is_finite_and_the_run_records_its_cost(whole_runs, algo: str):
     run = whole_runs[algo]
-    term = run.algo.extra_loss(len(TASKS))
-    if term is not None:
-        value = term(_a_batch(run, 0))
-        assert value.dim() == 0 and torch.isfinite(value)
+    last = len(TASKS) - 1  # a task the policy has (T2S adds a task's tokens when it starts)
+    value = run.algo.step_loss(last)(_a_batch(run, last))
+    assert value.dim() == 0 and torch.isfinite(value)
     results = run.results
     assert len(results.train) == len(run.plan)
     assert all(epoch["seconds"] > 0 and epoch["samples"] > 0 for stage in results.train for epoch in stage)
@@ -165,6 +165,11 @@ def _windows(run: LifelongRun, k: int) -> WindowDataset:
 def _a_batch(run: LifelongRun, k: int) -> dict[str, torch.Tensor]:
     """A training batch of task k's windows."""
     return next(_windows(run, k).batches(run.config.train.batch_size, np.random.default_rng(0)))
+
+
+def _distillation(algo: M2Distill, batch: dict[str, torch.Tensor], k: int) -> torch.Tensor:
+    """The distillation terms on ``batch``, the student's forward run here."""
+    return algo.distillation(batch, algo.policy(batch, k, latents=True), k)
 
 
 def test_ewc_penalty_is_lambda_times_the_fisher_weighted_squared_distance_without_a_half(data: Path,
@@ -342,7 +347,7 @@ def test_m2distill_is_er_when_every_distillation_weight_is_zero(data: Path, tmp_
     for algo in (er, zero):
         algo.policy.eval()
         torch.manual_seed(0)  # the replay batch's input noise
-        losses.append(float(algo.extra_loss(1)(batch).detach()))
+        losses.append(float(algo.step_loss(1)(batch).detach()))
     assert losses[0] == losses[1]
 
 
@@ -352,11 +357,11 @@ def test_m2distill_terms_vanish_at_the_teacher_and_grow_as_the_student_moves(dat
     algo = _m2distill(run)
     algo.policy.eval()  # no dropout: the student is exactly the teacher
     batch = _a_batch(run, 1)
-    assert float(algo.distillation(batch, 1)) == 0.0
+    assert float(_distillation(algo, batch, 1)) == 0.0
     with torch.no_grad():
         for p in algo.policy.agentview.parameters():
             p.add_(0.05 * torch.randn_like(p))
-    moved = algo.distillation(batch, 1)
+    moved = _distillation(algo, batch, 1)
     assert float(moved) > 0
     moved.backward()
     assert all(p.grad.abs().sum() > 0 for p in algo.policy.agentview.parameters())
@@ -365,7 +370,23 @@ def test_m2distill_terms_vanish_at_the_teacher_and_grow_as_the_student_moves(dat
     text_only = _m2distill(run, image=0.0, extra=0.0, policy=0.0)
     text_only.policy.load_state_dict(algo.policy.state_dict())
     text_only.policy.eval()
-    assert float(text_only.distillation(batch, 1)) == 0.0
+    assert float(_distillation(text_only, batch, 1)) == 0.0
+
+
+def test_m2distill_runs_one_student_forward_per_batch(data: Path, tmp_path: Path):
+    """A training step of task 1: the student runs once on the current batch (its behaviour
+    cloning and its distillation share that forward, dropout draw included) and once on the
+    replay batch; the teacher once on each."""
+    run = _short_run(data, tmp_path / "run", "m2distill", options={"n_memories": 5})
+    algo = _m2distill(run)
+    calls = {"student": 0, "teacher": 0}
+    for name, net in (("student", algo.policy), ("teacher", algo.teacher)):
+        net.register_forward_hook(lambda *_, name=name: calls.__setitem__(name, calls[name] + 1))
+    windows = _windows(run, 1)
+    train = replace(run.config.train, epochs=1)
+    train_task(algo.policy, 1, windows, train, np.random.default_rng(0), step_loss=algo.step_loss(1))
+    steps = math.ceil(len(windows) / train.batch_size)
+    assert calls == {"student": 2 * steps, "teacher": 2 * steps}
 
 
 def test_m2distill_needs_no_state_beyond_er_the_teacher_is_the_policy_at_the_tasks_start(data: Path,

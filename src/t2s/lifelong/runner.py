@@ -280,7 +280,7 @@ class LifelongRun:
         if 0 in when:
             evaluate_epoch(0)
         stats = train_task(algo.policy, k, data, config.train, stream_rng(config.seed, "train.batches", s), after_epoch,
-                           algo.extra_loss(k), algo.after_step)
+                           algo.step_loss(k), algo.after_step)
         if best:
             algo.restore(best[0][1])
         for t in stage.trains:

@@ -2,8 +2,9 @@
 
 Per task a fresh AdamW over exactly what the policy says the task may change
 (``trainable_parameters``), a cosine schedule to ``lr_min`` over the task's steps, gradient
-clipping, dropout on. ``extra_loss`` lets an algorithm add its term (EWC's penalty, a
-replay batch's loss, a distillation on the step's batch) without another copy of this loop.
+clipping, dropout on. ``step_loss`` lets an algorithm say what a step minimises (EWC's
+penalty added, a replay batch's loss, a distillation on the step's batch) without another
+copy of this loop.
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ from t2s.data.dataset import WindowDataset
 from t2s.lifelong.config import TrainConfig
 from t2s.threads import flush_denormals, torch_threads
 
-#: A term added to a training step's loss, from the step's batch (input noise applied).
-ExtraLoss = Callable[[dict[str, Tensor]], Tensor]
+#: A training step's whole loss, from its batch (input noise applied).
+StepLoss = Callable[[dict[str, Tensor]], Tensor]
 
 
 @dataclass
@@ -64,12 +65,13 @@ def train_task(
     config: TrainConfig,
     rng: np.random.Generator,
     after_epoch: Callable[[EpochStats], None] | None = None,
-    extra_loss: ExtraLoss | None = None,
+    step_loss: StepLoss | None = None,
     after_step: Callable[[], None] | None = None,
     progress: Callable[[EpochStats], None] | None = None,
 ) -> list[EpochStats]:
     """Train ``policy`` on task ``task`` for ``config.epochs`` epochs; one stats row per epoch.
 
+    ``step_loss``: what each step minimises (default: the policy's behaviour-cloning loss).
     ``after_epoch`` runs after each epoch (evaluation, checkpoints); ``progress`` too, for
     display. ``after_step`` runs after each optimiser step (PackNet restores frozen weights).
     The batch order comes from ``rng`` alone, so a seed fixes the whole run.
@@ -77,6 +79,7 @@ def train_task(
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     per_epoch = math.ceil(len(data) / config.batch_size)
     optimizer, schedule = make_optimizer(params, config, per_epoch * config.epochs)
+    step_loss = step_loss or (lambda batch: policy.loss(batch, task))
     history = []
     with torch_threads(config.threads), flush_denormals():
         for epoch in range(1, config.epochs + 1):
@@ -84,9 +87,7 @@ def train_task(
             start, total, count = time.perf_counter(), 0.0, 0
             for batch in data.batches(config.batch_size, rng):
                 batch = perturb(batch, policy, config)
-                loss = policy.loss(batch, task)
-                if extra_loss is not None:
-                    loss = loss + extra_loss(batch)
+                loss = step_loss(batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, config.grad_clip)

@@ -232,13 +232,14 @@ class Policy(nn.Module):
             self.proprio_mean.copy_(proprio.mean(0))
             self.proprio_std.copy_(proprio.std(0).clamp_min(1e-3))
 
-    def loss(self, batch: Mapping[str, Tensor], task: int) -> Tensor:
-        """Scalar behaviour-cloning loss over every step (and chunk target) the mask keeps."""
+    def loss(self, batch: Mapping[str, Tensor], task: int, out: Mapping[str, Tensor] | None = None) -> Tensor:
+        """Scalar behaviour-cloning loss over every step (and chunk target) the mask keeps;
+        ``out``: this batch's forward, if the caller has run it already."""
         b, t = self._check_batch(batch, targets=True)
         ref = self._reference()
         mask = batch.get("mask", torch.ones(b, t, dtype=torch.bool)).to(ref)
         mask = mask.unsqueeze(-1).expand(b, t, self.config.chunk) if mask.dim() == 2 else mask
-        return self.head.loss(self(batch, task), batch["actions"].to(ref), mask)
+        return self.head.loss(self(batch, task) if out is None else out, batch["actions"].to(ref), mask)
 
     def samples(self, greedy: bool) -> bool:
         """Whether acting draws random numbers (a GMM head that samples), so that an

@@ -7,7 +7,9 @@ evaluations, checkpoints, resume — and asks the algorithm for its plan and its
                                 ends with (one task after another; multitask: all at once)
     start_task(k, features)     before training task k (T2S selects its tokens here)
     extra_loss(k)               a term added to each step's loss, given the step's batch (EWC's
-                                penalty, ER's replay batch, M2Distill's distillation), or None
+                                penalty, ER's replay batch), or None
+    step_loss(k)                a step's whole loss: behaviour cloning plus extra_loss (M2Distill
+                                overrides it: its terms reuse the step's own forward)
     after_step()                after every optimiser step (PackNet re-freezes weights)
     end_task(k, data)           after training task k (EWC's Fisher, PackNet's pruning, ER's memory)
     evaluating(j)               the policy as it acts when task j is evaluated (PackNet masks
@@ -38,10 +40,12 @@ from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import TaskFeatures
 from t2s.lifelong.config import RunConfig
-from t2s.lifelong.trainer import ExtraLoss
+from t2s.lifelong.trainer import StepLoss
 from t2s.models.policy import Policy
 
 ALGORITHMS: dict[str, type[Algorithm]] = {}
+#: A term added to a training step's loss, from the step's batch (input noise applied).
+ExtraLoss = Callable[[dict[str, Tensor]], Tensor]
 
 
 def register(name: str) -> Callable[[type[Algorithm]], type[Algorithm]]:
@@ -125,6 +129,14 @@ class Algorithm(abc.ABC):
         """While task k trains: a term added to each step's loss, computed from the step's batch
         (input noise applied), or None for plain behaviour cloning."""
         return None
+
+    def step_loss(self, k: int) -> StepLoss:
+        """While task k trains: a step's whole loss on its batch, behaviour cloning plus
+        ``extra_loss``'s term. Override this instead where a term needs the step's own forward."""
+        extra = self.extra_loss(k)
+        if extra is None:
+            return lambda batch: self.policy.loss(batch, k)
+        return lambda batch: self.policy.loss(batch, k) + extra(batch)
 
     def end_task(self, k: int, data: WindowDataset) -> None:
         """After training task k (with ``eval.select="libero"``, its best evaluation already reloaded)."""

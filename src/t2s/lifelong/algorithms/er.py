@@ -32,9 +32,9 @@ from torch import Tensor
 
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
-from t2s.lifelong.algorithms.base import register
+from t2s.lifelong.algorithms.base import ExtraLoss, register
 from t2s.lifelong.algorithms.sequential import Sequential
-from t2s.lifelong.trainer import ExtraLoss, perturb
+from t2s.lifelong.trainer import perturb
 from t2s.seeding import stream_rng
 
 MEMORIES = ("first", "random")

@@ -24,9 +24,9 @@ import torch
 from torch import Tensor
 
 from t2s.data.dataset import WindowDataset
-from t2s.lifelong.algorithms.base import register
+from t2s.lifelong.algorithms.base import ExtraLoss, register
 from t2s.lifelong.algorithms.sequential import Sequential
-from t2s.lifelong.trainer import ExtraLoss, perturb
+from t2s.lifelong.trainer import perturb
 from t2s.seeding import stream_rng, stream_seed
 
 

@@ -4,7 +4,8 @@ Roy et al., "M2Distill: Multi-Modal Distillation for Lifelong Imitation Learning
 2410.00064, ICRA 2025). No code is public; this follows the paper's description. While task
 k > 0 trains, the policy as it was after task k−1 is a frozen teacher, and each step adds to
 LIBERO's ER (``er.py``: the replay batch's behaviour-cloning loss) four distillation terms,
-on the current batch and on the replay batch alike:
+on the current batch and on the replay batch alike, each batch's terms and behaviour cloning
+from one forward of the student (so one dropout draw, and no second forward):
 
 - ``image``: squared L2 between teacher and student latents of each camera (agentview and
   eye-in-hand), summed over the two;
@@ -36,7 +37,7 @@ from t2s import T2SError
 from t2s.data.features import TaskFeatures
 from t2s.lifelong.algorithms.base import register
 from t2s.lifelong.algorithms.er import ExperienceReplay
-from t2s.lifelong.trainer import ExtraLoss
+from t2s.lifelong.trainer import StepLoss
 from t2s.models.heads import GMMHead
 from t2s.models.policy import Policy
 
@@ -68,25 +69,29 @@ class M2Distill(ExperienceReplay):
         if k > 0:
             self.teacher = copy.deepcopy(self.policy).eval().requires_grad_(False)
 
-    def extra_loss(self, k: int) -> ExtraLoss | None:
+    def step_loss(self, k: int) -> StepLoss:
+        """Task 0: behaviour cloning. Later tasks: on the current batch and on ER's replay batch,
+        behaviour cloning plus the distillation terms (ER's ``extra_loss`` is not used)."""
         if self.teacher is None:
-            return None
+            return super().step_loss(k)
         replayed = self.replay_batches(k) if self.kept else None
 
         def loss(current: dict[str, Tensor]) -> Tensor:
-            total = self.distillation(current, k)
-            if replayed is not None:
-                replay = next(replayed)
-                total = total + self.policy.loss(replay, k) + self.distillation(replay, k)
-            return total
+            total = self.distilled_loss(current, k)
+            return total + self.distilled_loss(next(replayed), k) if replayed is not None else total
 
         return loss
 
-    def distillation(self, batch: dict[str, Tensor], k: int) -> Tensor:
-        """The weighted sum of the four terms (module docstring) on one batch."""
+    def distilled_loss(self, batch: dict[str, Tensor], k: int) -> Tensor:
+        """Behaviour cloning plus the distillation terms on one batch, from one student forward."""
+        new = self.policy(batch, k, latents=True)
+        return self.policy.loss(batch, k, new) + self.distillation(batch, new, k)
+
+    def distillation(self, batch: dict[str, Tensor], new: dict[str, Tensor], k: int) -> Tensor:
+        """The weighted sum of the four terms (module docstring) on one batch, given the
+        student's forward on it."""
         with torch.no_grad():
             old = self.teacher(batch, k, latents=True)
-        new = self.policy(batch, k, latents=True)
         total = torch.zeros(())
         for term, keys in LATENTS.items():
             weight = float(self.options[term])
