@@ -98,11 +98,13 @@ def test_damaged_cache_is_a_clear_error(built, tmp_path: Path):
 
 
 def test_cli_build_prints_sizes_and_info_names_missing_files(cli, small_demos: Path, tmp_path: Path):
-    cache = tmp_path / "cache"
-    missing = cli("features", "info", "--data", str(small_demos), "--cache", str(cache))
+    demos = tmp_path / "demos"  # a dataset of its own: the cache goes beside it, where training reads it
+    shutil.copytree(small_demos, demos, ignore=shutil.ignore_patterns("features"))
+    missing = cli("features", "info", "--data", str(demos))
     assert missing.returncode == 2 and "t2s features build" in missing.stderr and "Traceback" not in missing.stderr
-    done = cli("features", "build", "--data", str(small_demos), "--cache", str(cache))
+    done = cli("features", "build", "--data", str(demos))
     assert done.returncode == 0, done.stderr
     assert "put_the_bowl_on_the_plate" in done.stdout and "1 built" in done.stdout
-    again = cli("features", "info", "--data", str(small_demos), "--cache", str(cache))
+    assert (demos / "features").is_dir()
+    again = cli("features", "info", "--data", str(demos))
     assert again.returncode == 0 and "1280" in again.stdout

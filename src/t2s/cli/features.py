@@ -13,14 +13,14 @@ app = typer.Typer(help="Frozen-encoder features of every demo frame, computed on
 console = Console()
 
 DATA = typer.Option(..., "--data", "-d", help="A *_demo.hdf5 file or a directory of them.")
-CACHE = typer.Option(None, "--cache", help="Cache directory (default: <data dir>/features).")
 VISION = typer.Option("pooled", "--vision", help="Vision feature form: pooled (1280) or map (16x1280).")
 
 
 @app.command()
-def build(data: Path = DATA, cache: Path = CACHE, vision: str = VISION,
+def build(data: Path = DATA, vision: str = VISION,
           batch_size: int = typer.Option(64, "--batch-size", help="Images per encoder call.")) -> None:
-    """Encode every frame of every demo (resumable; complete caches are kept)."""
+    """Encode every frame of every demo into <data dir>/features, where training reads them
+    (resumable; complete caches are kept)."""
     from tqdm import tqdm
 
     from t2s.data.features import Encoders, build_features, open_features
@@ -32,7 +32,7 @@ def build(data: Path = DATA, cache: Path = CACHE, vision: str = VISION,
         return bars[-1].update
 
     start = time.perf_counter()
-    results = build_features(data, cache, Encoders(vision_form=vision, batch_size=batch_size), progress)
+    results = build_features(data, encoders=Encoders(vision_form=vision, batch_size=batch_size), progress=progress)
     for bar in bars:
         bar.close()
     built = sum(now for _, now in results)
@@ -41,11 +41,11 @@ def build(data: Path = DATA, cache: Path = CACHE, vision: str = VISION,
 
 
 @app.command()
-def info(data: Path = DATA, cache: Path = CACHE, vision: str = VISION) -> None:
+def info(data: Path = DATA, vision: str = VISION) -> None:
     """Show the cached features of a dataset (an error names any file still to build)."""
     from t2s.data.features import load_features
 
-    print_table(load_features(data, cache, vision), "")
+    print_table(load_features(data, vision_form=vision), "")
 
 
 def print_table(features, caption: str) -> None:
