@@ -60,6 +60,20 @@ def test_complete_cache_is_kept_and_a_changed_file_is_never_read_stale(built, tm
         load_features(changed, cache)
 
 
+def test_a_task_worded_anew_is_never_read_with_its_old_embedding(built, monkeypatch):
+    """The instruction embedded comes from t2s's task table, not the file: a new wording of
+    the task is another key, so its cache must be built again."""
+    from dataclasses import replace
+
+    import t2s.envs.suites as suites
+
+    data, cache = built
+    task = get_task(SMALL_SUITE, SMALL_TASK)
+    monkeypatch.setattr(suites, "get_task", lambda suite, task_id: replace(task, language=task.language + " now"))
+    with pytest.raises(T2SError, match="task's wording.*t2s features build --data"):
+        load_features(data, cache)
+
+
 def test_interrupted_build_resumes_at_the_first_unfinished_demo(small_demos: Path, tmp_path: Path):
     cache = tmp_path / "cache"
 

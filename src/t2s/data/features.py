@@ -1,9 +1,9 @@
 """The feature cache: frozen-encoder features of every frame of every demo, computed once.
 
 Training never decodes an image: it reads what ``t2s features build`` wrote here. One
-directory per demo file and encoder, named by a key that hashes the file's bytes and the
-encoders' identities, so a regenerated dataset or a changed encoder can never be read
-stale (it simply has another key)::
+directory per demo file and encoder, named by a key that hashes the file's bytes, the
+encoders' identities and the instruction embedded, so a regenerated dataset, a changed
+encoder or a task's new wording can never be read stale (it simply has another key)::
 
     <cache>/<task name>-<key>/
         meta.json           format, key, source file + sha256, encoder identities, instruction,
@@ -115,8 +115,8 @@ def default_cache_dir(data: Path) -> Path:
     return (data if data.is_dir() else data.parent) / CACHE_DIR_NAME
 
 
-def cache_key(file_hash: str, vision_identity: str, language_identity: str) -> str:
-    text = "\n".join([CACHE_FORMAT, file_hash, vision_identity, language_identity])
+def cache_key(file_hash: str, vision_identity: str, language_identity: str, instruction: str) -> str:
+    text = "\n".join([CACHE_FORMAT, file_hash, vision_identity, language_identity, instruction])
     return sha256(text.encode()).hexdigest()[:16]
 
 
@@ -159,7 +159,7 @@ def build_features(
             with DemoFile(file) as demos:
                 if vision is None or vision.image_size != demos.image_size[0]:
                     vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
-                target = cache_path(cache_dir, file, vision.identity, language.identity)
+                target = cache_path(cache_dir, demos, vision.identity, language.identity)
                 if target.is_dir():
                     done.append((target, False))
                     continue
@@ -169,10 +169,12 @@ def build_features(
     return done
 
 
-def cache_path(cache_dir: Path, file: Path, vision_identity: str, language_identity: str) -> Path:
-    """Where the cache of ``file``'s current bytes and these encoders lives (built or not)."""
-    key = cache_key(file_sha256(file), vision_identity, language_identity)
-    return cache_dir / f"{file.stem.removesuffix('_demo')}-{key}"
+def cache_path(cache_dir: Path, demos: DemoFile, vision_identity: str, language_identity: str) -> Path:
+    """Where the cache of the demo file's current bytes, its task's instruction and these
+    encoders lives (built or not)."""
+    instruction = task_instruction(demos.meta, demos.path)[0]
+    key = cache_key(file_sha256(demos.path), vision_identity, language_identity, instruction)
+    return cache_dir / f"{demos.path.stem.removesuffix('_demo')}-{key}"
 
 
 def _build_one(demos: DemoFile, target: Path, vision, language, batch_size: int, tick: Callable) -> None:
@@ -257,12 +259,11 @@ def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = 
     out = []
     for file in find_demo_files(data):
         with DemoFile(file) as demos:
-            image_size = demos.image_size[0]
-        target = cache_path(cache_dir, file, *_identities(vision_form, image_size))
+            target = cache_path(cache_dir, demos, *_identities(vision_form, demos.image_size[0]))
         if not (target / "meta.json").is_file():
             raise T2SError(
-                f"{file}: no feature cache for this file's current contents and the {vision_form} "
-                f"encoder in {cache_dir}; build it with `t2s features build --data {data}"
+                f"{file}: no feature cache for this file's current contents, its task's wording and the "
+                f"{vision_form} encoder in {cache_dir}; build it with `t2s features build --data {data}"
                 + (f" --vision {vision_form}`" if vision_form != "pooled" else "`")
             )
         out.append(open_features(target))
