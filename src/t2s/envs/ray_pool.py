@@ -111,8 +111,10 @@ class RayWorker(Worker):
         return "worker died (its Ray actor's connection broke)"
 
     def close(self) -> None:
+        """As a worker process is closed: ask the env to close, give it 10 s, then kill."""
         try:
-            self.conn.send(("close", None))  # the env closes itself before the actor goes
+            self.conn.send(("close", None))
+            self._ray.wait([self.serving], timeout=10)
         except OSError:
             pass
         self.conn.close()

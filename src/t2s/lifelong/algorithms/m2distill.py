@@ -78,7 +78,9 @@ class M2Distill(ExperienceReplay):
 
         def loss(current: dict[str, Tensor]) -> Tensor:
             total = self.distilled_loss(current, k)
-            return total + self.distilled_loss(next(replayed), k) if replayed is not None else total
+            if replayed is not None:
+                total = total + self.distilled_loss(next(replayed), k)
+            return total
 
         return loss
 
