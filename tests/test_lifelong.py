@@ -21,6 +21,7 @@ from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RESULTS_FILE, RunResults
 from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
+from t2s.report.summary import metrics_by_diag
 
 #: Two "tasks" of the run: the same demos learnt twice (positions 0 and 1), so two real
 #: tasks' worth of protocol runs on one small dataset.
@@ -147,6 +148,17 @@ def test_a_task_ends_with_its_last_epoch_or_by_libero_rule_its_strictly_best(
     assert epochs == ([0, 1, 2] if select == "libero" else [1, 2])
     final = next(e for e in results.evaluations if e.epoch is None)
     assert final.reused_from == {"after_task": 0, "epoch": kept}
+
+
+def test_every_zero_evaluates_only_the_trained_policy_and_has_no_epoch1_reading(data: Path, tmp_path: Path):
+    request = _configured(_request(data, tmp_path / "run", "t2s"), policy={"head": "mse"}, train={"epochs": 2},
+                          eval={"every": 0})
+    results = start_run(replace(request, task_ids=[SMALL_TASK]))
+    assert [(e.epoch, e.reused_from) for e in results.evaluations] == [(2, None), (None, {"after_task": 0, "epoch": 2})]
+    readings = metrics_by_diag(results)
+    assert readings["epoch1"] is None and readings["final"] is not None and readings["libero"] is not None
+    with pytest.raises(T2SError, match="eval.every=-1"):
+        profile("smoke").with_overrides(eval={"every": -1})
 
 
 @pytest.mark.parametrize("algo, architecture", [("t2s", "t2s"), ("sequential", "linear")])

@@ -44,7 +44,10 @@ class EvalConfig:
 
     episodes: int = 20
     max_steps: int = 600
-    every: int = 5  # evaluate the current task every N epochs (and after epoch 1 and the last)
+    # Evaluate the current task every N epochs, and after epoch 1 and the last. 0: after the
+    # last only — no epoch-1 reading of the diagonal, at one evaluation less per task (a
+    # single-task table, where only the trained policy counts).
+    every: int = 5
     workers: int = 2  # env processes; the policy acts in the main process (results do not depend on W)
     # Where the W envs run: ``process`` (processes on this machine) or ``ray`` (Ray actors,
     # anywhere on the cluster this process joins, ``t2s.envs.ray_pool``); same episodes.
@@ -73,6 +76,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         check_choices(self)
+        if self.every < 0:
+            raise T2SError(f"eval.every={self.every}: give N > 0 (every N epochs, epoch 1 and the last) or 0 "
+                           "(after the last epoch only)")
         if self.first_state < 0 or self.first_state + self.episodes > LIBERO_INIT_STATES:
             raise T2SError(f"eval.first_state={self.first_state} with eval.episodes={self.episodes} asks for init "
                            f"states beyond the {LIBERO_INIT_STATES} every LIBERO task has: keep first_state + "

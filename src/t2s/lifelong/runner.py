@@ -78,10 +78,11 @@ class Events:
 
 
 def eval_epochs(config: RunConfig) -> set[int]:
-    """After epoch 1, every ``every`` epochs and after the last; LIBERO's selection adds epoch 0."""
-    epochs = config.train.epochs
+    """After epoch 1, every ``every`` epochs and after the last (``every`` 0: the last only);
+    LIBERO's selection adds epoch 0."""
+    epochs, every = config.train.epochs, config.eval.every
     first = {0} if config.eval.select == "libero" else set()
-    return {*first, 1, epochs, *range(config.eval.every, epochs + 1, config.eval.every)}
+    return {*first, epochs} if every == 0 else {*first, 1, epochs, *range(every, epochs + 1, every)}
 
 
 def checkpoint_path(out: Path, k: int) -> Path:
