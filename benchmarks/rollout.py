@@ -52,6 +52,29 @@ INTERMEDIATE_COMMITS = {"cdce77f": "T2S acts in Policy.acting; lockstep envs, ll
 
 
 # -- measurements, each run in a child process (``--child``) ---------------------------------
+def tree_cpu_seconds(root: int | None = None) -> float:
+    """CPU seconds (user + system) of a process and all its descendants, from /proc: what a
+    run of envs costs whatever hosts them (the env workers are children of the run; a local
+    Ray's daemons are children of the process that started it, its actors of its raylet)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    children: dict[int, list[int]] = {}
+    cpu: dict[int, float] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rpartition(")")[2].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        pid = int(stat.parent.name)
+        children.setdefault(int(fields[1]), []).append(pid)  # fields[1]: the parent's pid
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+    total, todo = 0.0, [root or os.getpid()]
+    while todo:
+        pid = todo.pop()
+        total += cpu.get(pid, 0.0)
+        todo += children.get(pid, [])
+    return total
+
+
 def upstream_loop(suite: str, task: int, steps: int) -> dict:
     from t2s.envs.gl import configure_gl
     from t2s.envs.suites import evaluation_init_states, get_task
@@ -120,12 +143,14 @@ def evaluation(suite: str, task: int, steps: int, workers: int, profile: bool = 
         for measured_steps in (5, steps):  # a short warm-up evaluation, then the measured one
             actor = PolicyActor(policy, NUM_TASKS - 1, language)
             with actor if hasattr(actor, "__enter__") else contextlib.nullcontext(actor):
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), tree_cpu_seconds()
                 results = pool.evaluate(actor, states, range(workers), max_steps=measured_steps, seed=0)
-                seconds = time.perf_counter() - start
-            rates.append(sum(r.steps for r in results) / seconds)
+                seconds, cpu = time.perf_counter() - start, tree_cpu_seconds() - cpu_start
+            done = sum(r.steps for r in results)
+            rates.append(done / seconds)
             breakdown = pool.step_breakdown() if profile else {}
-    return {"steps_per_s": rates[-1], "breakdown_ms": breakdown, "ms_per_step": 1000 / rates[-1]}
+    return {"steps_per_s": rates[-1], "breakdown_ms": breakdown, "ms_per_step": 1000 / rates[-1],
+            "cpu_ms_per_step": 1000 * cpu / done}
 
 
 MEASURES = {"upstream_loop": upstream_loop, "raw_loop": raw_loop, "evaluation": evaluation}
