@@ -1,4 +1,5 @@
-"""``report.md``: Table I of the paper from stored runs, each run's matrix and plots."""
+"""``report.md``: Table I of the paper from stored runs, each run's matrix and plots; one-task
+runs (single-task success) in a table of their own (``t2s.report.single_task``)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
+from t2s.report.single_task import is_single_task, single_task_md
 from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
@@ -161,6 +163,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         raise T2SError(f"unfinished run(s): {', '.join(unfinished)}; finish them with `t2s run --resume RUN`")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    lifelong = [r for r in runs if not is_single_task(r)]
     parts = [
         "# t2s report", "",
         "Success rates in %. FWT, NBT and AUC under each reading of the diagonal r[m][m] (`t2s metrics "
@@ -169,10 +172,14 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         "options and profile. "
         "Multitask rows give the mean final success in the FWT column (no transfer metrics). " + PAPER_NOTE, "",
     ]
-    for diag in DIAGS:
-        parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(runs, diag), ""]
-    parts += sanity_md(runs)
+    for diag in DIAGS if lifelong else ():
+        parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(lifelong, diag), ""]
+    parts += sanity_md(lifelong)
+    parts += single_task_md(runs)
+    parts += _single_task_runs_md(run_dirs, runs)
     for i, (run_dir, run) in enumerate(zip(run_dirs, runs)):
+        if is_single_task(run):
+            continue
         name = f"{i + 1:02d}_{run.suite}_{run.algo}_seed{run.seed}"
         figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
                    plots.learning_curves(run, out / f"{name}_curves.png")]
@@ -202,7 +209,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                       "T2S: a task's j tokens (key + value each) are its active parameters; its output lies in "
                       "the span of its j value tokens. The `nn.Linear` twin of the baselines, same sizes. Policy "
                       f"config `{policy}`.", "", *table, ""]
-    parts += ablations_md(runs, out)
+    parts += ablations_md(lifelong, out)
     parts += _ledger_md(run_dirs, runs)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
@@ -210,6 +217,15 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")
     return path
+
+
+def _single_task_runs_md(run_dirs: list[Path], runs: list[RunResults]) -> list[str]:
+    """One line per one-task run (its matrix is its one number): where it is and how it ran."""
+    lines = [f"- `{d}`: {r.label} on {r.suite} task {r.task_ids[0]}, seed {r.seed}, {100 * r.matrix()[0][0]:.0f} % "
+             f"of {r.config['eval']['episodes']} episodes{_states(r.config['eval'])}; profile "
+             f"`{r.config['profile']}`; commit `{r.provenance.get('git_commit')}`; {r.cost_note()}"
+             for d, r in zip(run_dirs, runs) if is_single_task(r)]
+    return ["One-task runs:", "", *lines, ""] if lines else []
 
 
 def _states(evaluation: dict) -> str:
