@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK
+from t2s import T2SError
 from t2s.lifelong.results import RunResults
 
 SMOKE = ["--profile", "smoke", "--tasks", str(SMALL_TASK), "--set", "train.epochs=1", "--set", "eval.episodes=1",
@@ -92,3 +93,19 @@ def test_task_orders_are_an_axis_and_a_shuffled_cell_runs_its_order(tmp_path: Pa
     for bad in (["random"], ["shuffle:x"]):
         with pytest.raises(T2SError, match="--orders"):
             SweepSpec(suites=[SMALL_SUITE], algos=["t2s"], seeds=[0], profile="laptop", orders=bad).check()
+
+
+def test_one_at_a_time_varies_each_option_and_order_alone_around_the_defaults(tmp_path: Path):
+    from t2s.lifelong.sweep import SweepSpec, open_sweep
+
+    spec = SweepSpec(suites=[SMALL_SUITE], algos=["t2s", "sequential"], seeds=[0], profile="laptop",
+                     grid={"mu": [0.1, 0.9], "guidance": ["task_id"], "naive_tokens": [True]},
+                     orders=["default", "shuffle:0"], data={SMALL_SUITE: "data"}, one_at_a_time=True)
+    names = sorted(c.name.split("/")[1] for c in spec.cells())
+    assert names == ["sequential", "sequential_order-shuffle0", "t2s", "t2s_guidance-task_id", "t2s_mu-0.1",
+                     "t2s_mu-0.9", "t2s_naive_tokens-True", "t2s_order-shuffle0"]  # 1 + 4 + 1 for t2s, not 2·1·1·2
+    full = SweepSpec(**{**vars(spec), "one_at_a_time": False})
+    assert len([c for c in full.cells() if c.algo == "t2s"]) == 2 * 1 * 1 * 2
+    open_sweep(tmp_path, spec)
+    with pytest.raises(T2SError, match="one_at_a_time: False → True"):  # the same out asked for the product
+        open_sweep(tmp_path, full)

@@ -38,6 +38,9 @@ def sweep(
                                    "cells only for algorithms that take it."),
     orders: str = typer.Option("default", "--orders", help="Comma-separated task orders: default, "
                                "shuffle:<seed> (e.g. default,shuffle:0,shuffle:1)."),
+    one_at_a_time: bool = typer.Option(False, "--one-at-a-time", help="Vary each --grid value and each other "
+                                       "--orders alone around the algorithm's defaults (the paper's ablations), "
+                                       "instead of every combination."),
     profile: str = typer.Option("laptop", "--profile", "-p", help="paper, laptop or smoke."),
     tasks: str = typer.Option(None, "--tasks", "-t", help="Task ids of every suite (default: all)."),
     each_task: bool = typer.Option(False, "--each-task", help="One one-task run per task id (single-task "
@@ -77,7 +80,7 @@ def sweep(
     spec = SweepSpec(suites=suite_list, algos=_split(algos, "--algos"),
                      seeds=_seeds(seeds), profile=profile, grid=parse_grid(grid),
                      tasks=tasks, each_task=each_task, overrides=list(overrides or []), data=data,
-                     orders=_split(orders, "--orders"))
+                     orders=_split(orders, "--orders"), one_at_a_time=one_at_a_time)
     spec = open_sweep(out, spec)
     for suite in spec.suites:
         console.rule(f"{suite}: demos and features in {spec.data[suite]}")

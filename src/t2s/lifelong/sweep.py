@@ -12,7 +12,9 @@ cells. A cell runs as its own ``t2s run`` process (``--resume`` when it has begu
 crash in one cell fails that cell alone, with its reason kept in ``failed.json``, and the
 others go on; rerunning the sweep continues every unfinished cell and skips finished ones.
 ``--grid name=v1,v2`` adds cells only for algorithms that take option ``name``;
-``--orders default,shuffle:0`` adds a cell per task order; ``--each-task`` makes one one-task
+``--orders default,shuffle:0`` adds a cell per task order; the cells are the full product of
+both, or with ``--one-at-a-time`` one setting varied at a time around the algorithm's
+defaults (the paper's ablations: 1 + Σ values cells, not Π); ``--each-task`` makes one one-task
 run per task id (single-task success, task by task). A cell is running when its run
 directory's lock is held (``t2s.files.directory_lock``).
 
@@ -78,6 +80,7 @@ class SweepSpec:
     overrides: list[str] = field(default_factory=list)  # --set for every cell
     data: dict[str, str] = field(default_factory=dict)  # suite -> its demo directory
     orders: list[str] = field(default_factory=lambda: ["default"])  # task orders: default, shuffle:<seed>
+    one_at_a_time: bool = False  # vary one grid option or order at a time, not their product
 
     def cells(self) -> list[Cell]:
         """Suite by suite, algorithm by algorithm, each option combination and task order, seed by seed."""
@@ -89,10 +92,18 @@ class SweepSpec:
             for task, algo in itertools.product(tasks, self.algos):
                 takes = algorithm_class(algo).option_defaults
                 axes = {name: values for name, values in self.grid.items() if name in takes}
-                for combo, order in itertools.product(itertools.product(*axes.values()), self.orders):
-                    options = dict(zip(axes, combo, strict=True))
+                for options, order in self._variants(axes):
                     cells += [Cell(suite, algo, seed, options, task, order) for seed in self.seeds]
         return cells
+
+    def _variants(self, axes: dict[str, list[Any]]) -> list[tuple[dict[str, Any], str]]:
+        """(options, task order) of an algorithm's cells: every combination, or one at a time —
+        the defaults in the default order, then each option value alone, then each other order."""
+        if not self.one_at_a_time:
+            combos = [dict(zip(axes, combo, strict=True)) for combo in itertools.product(*axes.values())]
+            return [(options, order) for options in combos for order in self.orders]
+        return [({}, "default"), *[({name: v}, "default") for name, values in axes.items() for v in values],
+                *[({}, order) for order in self.orders if order != "default"]]
 
     def check(self) -> None:
         for order in self.orders:
