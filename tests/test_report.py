@@ -222,6 +222,7 @@ def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_
     text = write_report([*singles, lifelong], tmp_path / "report").read_text()
     table_one = text.split("## Single-task success")[0]
     assert "| t2s | 85.0 | " in table_one and "| sequential |" not in table_one  # one-task runs never averaged in
+    assert "Episodes per evaluation: 10 (one-task runs), 10 (lifelong runs)." in text
     assert "| libero_goal task | sequential single | t2s single | t2s lifelong | t2s Δ |" in text
     assert "| 3 | 70 | 70 ± 10 (n=2) | 90 | +20 |" in text
     assert "| 8 |  | 90 | 80 | -10 |" in text

@@ -53,8 +53,8 @@ def test_a_sweep_runs_every_cell_once_skips_finished_ones_and_reports_them(cli, 
     report = cli("report", str(out))
     assert report.returncode == 0, report.stderr
     assert "1 cell(s) not finished are left out" in report.stdout
-    text = (out / "report" / "report.md").read_text()
-    assert "| t2s (mu=0.5) |" in text and "| t2s (mu=0.9) |" in text and "| sequential |" in text
+    text = (out / "report" / "report.md").read_text()  # one task per cell: the single-task table, per option
+    assert f"| {SMALL_SUITE} task | sequential single | t2s (mu=0.5) single | t2s (mu=0.9) single |" in text
 
 
 def test_a_grid_no_algorithm_takes_is_a_clear_error(cli, tmp_path: Path):

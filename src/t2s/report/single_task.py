@@ -56,8 +56,11 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
     if not single:
         return []
     lifelong = _lifelong_diagonals(runs)
-    parts = ["## Single-task success", "",
-             f"{INTRO} Episodes per evaluation: {', '.join(map(str, sorted(episodes)))}.", ""]
+    lifelong_episodes = {r.config["eval"]["episodes"] for r in runs if not is_single_task(r) and not r.joint}
+    counts = f"Episodes per evaluation: {', '.join(map(str, sorted(episodes)))} (one-task runs)"
+    if lifelong_episodes:
+        counts += f", {', '.join(map(str, sorted(lifelong_episodes)))} (lifelong runs)"
+    parts = ["## Single-task success", "", f"{INTRO} {counts}.", ""]
     for suite in sorted({s for s, _, _ in single}):
         methods = sorted({m for s, _, m in single if s == suite})
         tasks = sorted({t for s, t, _ in single if s == suite})
