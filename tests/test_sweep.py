@@ -109,3 +109,47 @@ def test_one_at_a_time_varies_each_option_and_order_alone_around_the_defaults(tm
     open_sweep(tmp_path, spec)
     with pytest.raises(T2SError, match="one_at_a_time: False → True"):  # the same out asked for the product
         open_sweep(tmp_path, full)
+
+
+def _stored_run(spec, cell, out: Path, epochs: int | None = None) -> None:
+    """A finished run in the cell's directory, as its ``t2s run`` would have started it
+    (with ``epochs``: another number of epochs, i.e. another run)."""
+    from t2s.lifelong.algorithms import algorithm_class
+    from t2s.lifelong.sweep import cell_request
+
+    req = cell_request(spec, cell, out)
+    config = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options).config
+    if epochs is not None:
+        config = config.with_overrides(train={"epochs": epochs})
+    run = RunResults(req.suite, req.algo, list(req.task_ids), ["a"], config.to_dict(), req.config.seed, {},
+                     finished_tasks=1, algo_options=dict(req.algo_options))
+    run.save(out / cell.name)
+
+
+def test_a_cell_holding_a_run_with_other_settings_is_never_continued_nor_reported(tmp_path: Path):
+    """A finished run with the cell's very settings (e.g. one already measured, copied in) is
+    the cell, done; one with other settings is ``mismatched``: left alone and left out."""
+    from t2s.lifelong.sweep import SweepSpec, cell_status, finished_runs, open_sweep, run_cells
+
+    spec = open_sweep(tmp_path, SweepSpec(suites=[SMALL_SUITE], algos=["sequential"], seeds=[0, 1],
+                                          profile="smoke", tasks=str(SMALL_TASK), data={SMALL_SUITE: "data"}))
+    same, other = spec.cells()
+    _stored_run(spec, same, tmp_path)
+    _stored_run(spec, other, tmp_path, epochs=7)
+    assert cell_status(spec, tmp_path, same).state == "done"
+    mismatched = cell_status(spec, tmp_path, other)
+    assert mismatched.state == "mismatched" and "train.epochs: 2 → 7" in mismatched.reason
+    before = (tmp_path / other.name / "results.json").read_text()
+    assert [s.state for s in run_cells(spec, tmp_path)] == ["done", "mismatched"]  # nothing launched
+    assert (tmp_path / other.name / "results.json").read_text() == before
+    assert finished_runs(tmp_path) == [tmp_path / same.name]
+
+
+def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():
+    from t2s.lifelong.config import profile
+
+    mse = profile("smoke").with_overrides(policy={"head": "mse"})
+    assert mse.differences(mse.with_overrides(policy={"min_std": 1e-4, "modes": 3})) == []
+    gmm = profile("smoke").with_overrides(policy={"head": "gmm"})
+    assert gmm.differences(gmm.with_overrides(policy={"min_std": 1e-4})) == ["policy.min_std: 0.05 → 0.0001"]
+    assert mse.differences(gmm) == ["policy.head: 'mse' → 'gmm'"]

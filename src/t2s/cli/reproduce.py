@@ -17,8 +17,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from t2s.cli.run import print_summary, progress_events, task_order
+from t2s.cli.run import print_summary, progress_events
 from t2s.cli.settings import parse_algo_options, run_config
+from t2s.envs.suites import task_order
 
 console = Console()
 

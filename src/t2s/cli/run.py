@@ -14,19 +14,6 @@ from t2s.cli.settings import parse_algo_options, run_config
 console = Console()
 
 
-def task_order(suite: str, tasks: str | None, order: str, order_seed: int) -> list[int]:
-    """The task ids in the order they are learnt."""
-    from t2s.envs.suites import parse_task_ids
-    from t2s.seeding import stream_rng
-
-    ids = parse_task_ids(suite, tasks)
-    if order == "shuffle":
-        return [ids[i] for i in stream_rng(order_seed, "run.order").permutation(len(ids))]
-    if order != "default":
-        raise T2SError(f"--order must be default or shuffle, got {order!r}")
-    return ids
-
-
 def run(
     suite: str = typer.Option(None, "--suite", "-s", help="libero_object, libero_goal, libero_spatial."),
     algo: str = typer.Option("t2s", "--algo", "-a", help="t2s, sequential, er, ewc, packnet, m2distill, lotus, "
@@ -46,6 +33,7 @@ def run(
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Learn the tasks one after another; evaluate, checkpoint and record everything."""
+    from t2s.envs.suites import task_order
     from t2s.lifelong.runner import LifelongRun, RunRequest
 
     events = progress_events()

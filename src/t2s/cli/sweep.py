@@ -64,10 +64,9 @@ def sweep(
     """Make each suite's demos and features once, then run every cell not finished yet."""
     if ctx.invoked_subcommand is not None:
         return
-    from t2s.cli.run import task_order
     from t2s.cli.settings import parse_grid, parse_overrides
     from t2s.data.prepare import DataRecipe, prepare_suite
-    from t2s.envs.suites import check_suite
+    from t2s.envs.suites import check_suite, task_order
     from t2s.lifelong.config import profile as named_profile
     from t2s.lifelong.sweep import SweepSpec, open_sweep, run_cells
 
@@ -96,6 +95,10 @@ def sweep(
         cpus_per_cell = 1 if config.eval.backend == "ray" else config.eval.workers
     statuses = run_cells(spec, out, max_parallel, done, ray=ray, cpus_per_cell=cpus_per_cell)
     print_status(statuses)
+    mismatched = [s.cell.name for s in statuses if s.state == "mismatched"]
+    if mismatched:
+        raise T2SError(f"{len(mismatched)} cell(s) hold a run started with other settings and were left alone: "
+                       f"{', '.join(mismatched)} (the table says how they differ); move each away and rerun")
     failed = [s for s in statuses if s.state == "failed"]
     if failed:
         raise T2SError(f"{len(failed)} of {len(statuses)} cells failed (reasons above, each cell's log.txt beside "
@@ -107,7 +110,8 @@ def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
     """Every cell: done, running, failed (with the reason), partial or pending, and its progress."""
     from t2s.lifelong.sweep import cell_status, load_spec
 
-    print_status([cell_status(out, cell) for cell in load_spec(out).cells()])
+    spec = load_spec(out)
+    print_status([cell_status(spec, out, cell) for cell in spec.cells()])
 
 
 def print_status(statuses) -> None:
@@ -118,6 +122,6 @@ def print_status(statuses) -> None:
         table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", str(s.evaluations),
                       s.reason)
     console.print(table)
-    counts = {state: sum(s.state == state for s in statuses) for state in ("done", "running", "failed", "partial",
-                                                                           "pending")}
+    counts = {state: sum(s.state == state for s in statuses)
+              for state in ("done", "running", "failed", "mismatched", "partial", "pending")}
     console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n))

@@ -99,6 +99,19 @@ def parse_task_ids(suite: str, tasks: str | None) -> list[int]:
     return ids
 
 
+def task_order(suite: str, tasks: str | None, order: str = "default", order_seed: int = 0) -> list[int]:
+    """The task ids (``parse_task_ids``) in the order they are learnt: as given, or shuffled
+    with ``order_seed`` (``t2s run --order shuffle``)."""
+    from t2s.seeding import stream_rng
+
+    ids = parse_task_ids(suite, tasks)
+    if order == "shuffle":
+        return [ids[i] for i in stream_rng(order_seed, "run.order").permutation(len(ids))]
+    if order != "default":
+        raise T2SError(f"--order must be default or shuffle, got {order!r}")
+    return ids
+
+
 def evaluation_init_states(suite: str, task_id: int) -> np.ndarray:
     """The suite's fixed evaluation init states (50 × state_dim); never used for demos."""
     get_task(suite, task_id)

@@ -115,12 +115,14 @@ class RunConfig:
             raise T2SError(f"the stored run config does not fit this version of t2s ({err})") from None
 
     def differences(self, other: RunConfig) -> list[str]:
-        """``section.field: mine → other's`` for every setting that differs."""
+        """``section.field: mine → other's`` for every setting in effect that differs (a GMM
+        setting counts only where both policies have that head: ``PolicyConfig.in_effect``)."""
         mine, theirs = self.to_dict(), other.to_dict()
+        mine["policy"], theirs["policy"] = self.policy.in_effect(), other.policy.in_effect()
         out = [f"{k}: {mine[k]!r} → {theirs[k]!r}" for k in ("profile", "seed") if mine[k] != theirs[k]]
         for section in ("policy", "train", "eval"):
             out += [f"{section}.{k}: {v!r} → {theirs[section][k]!r}" for k, v in mine[section].items()
-                    if theirs[section][k] != v]
+                    if k in theirs[section] and theirs[section][k] != v]
         return out
 
     def with_overrides(self, **sections: dict[str, Any]) -> RunConfig:

@@ -158,7 +158,7 @@ class LifelongRun:
         """
         results = RunResults.load(out)
         if expected is not None:
-            changed = _request_differences(expected, results)
+            changed = request_differences(expected, results)
             if changed:
                 raise T2SError(f"{out} holds a run started with other settings ({'; '.join(changed)}, "
                                f"requested → stored); continue it as it is with `t2s run --resume {out}`, "
@@ -361,7 +361,7 @@ def _sampling_seed(seed: int, after_task: int, epoch: int | None, task: int) -> 
     return stream_seed(seed, "eval.sampling", after_task, 0 if epoch is None else epoch + 1, task)
 
 
-def _request_differences(req: RunRequest, results: RunResults) -> list[str]:
+def request_differences(req: RunRequest, results: RunResults) -> list[str]:
     """``what: requested → stored`` for every way the stored run differs from ``req``."""
     stored = RunConfig.from_dict(results.config)
     requested = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options).config

@@ -16,7 +16,8 @@ others go on; rerunning the sweep continues every unfinished cell and skips fini
 both, or with ``--one-at-a-time`` one setting varied at a time around the algorithm's
 defaults (the paper's ablations: 1 + Σ values cells, not Π); ``--each-task`` makes one one-task
 run per task id (single-task success, task by task). A cell is running when its run
-directory's lock is held (``t2s.files.directory_lock``).
+directory's lock is held (``t2s.files.directory_lock``); a run in its directory counts as
+the cell only if started with the cell's settings (``cell_status``).
 
 Cells run here, ``max_parallel`` at a time (threads, each waiting on its cell's process), or
 with ``ray`` as Ray tasks on a cluster (``t2s.cluster``): a task whose node dies is run again
@@ -43,6 +44,7 @@ from t2s import T2SError
 from t2s.files import LOCK_FILE, write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.results import RESULTS_FILE, RunResults
+from t2s.lifelong.runner import RunRequest, request_differences
 
 SPEC_FILE, LOG_FILE, FAILED_FILE = "sweep.json", "log.txt", "failed.json"
 LOCK_WAIT_S = 120  # how long a retried cell waits for its lost attempt's process to let go
@@ -177,17 +179,33 @@ def is_running(run_dir: Path) -> bool:
     return False
 
 
+def cell_request(spec: SweepSpec, cell: Cell, out: Path) -> RunRequest:
+    """The run a cell is: what its ``t2s run`` starts, and what a run found in its directory
+    must have been started with to count as the cell's."""
+    from t2s.cli.settings import run_config
+    from t2s.envs.suites import task_order
+
+    order, _, order_seed = cell.order.partition(":")
+    tasks = spec.tasks if cell.task is None else str(cell.task)
+    return RunRequest(cell.suite, cell.algo, task_order(cell.suite, tasks, order, int(order_seed or 0)),
+                      Path(spec.data[cell.suite]), Path(out) / cell.name,
+                      run_config(spec.profile, cell.seed, spec.overrides), dict(cell.options))
+
+
 @dataclass
 class CellStatus:
     cell: Cell
-    state: str  # done, running, failed, partial, pending
+    state: str  # done, running, failed, partial, pending; mismatched: its directory holds another run
     finished_tasks: int = 0
     tasks: int = 0
     evaluations: int = 0
     reason: str = ""
 
 
-def cell_status(out: Path, cell: Cell) -> CellStatus:
+def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
+    """Where the cell stands. A run in its directory started with other settings than the
+    cell's (copied in, or left by an edited sweep) is ``mismatched``: never continued as the
+    cell, never reported as it."""
     run_dir = Path(out) / cell.name
     status = CellStatus(cell, "pending")
     if (run_dir / RESULTS_FILE).exists():
@@ -195,6 +213,12 @@ def cell_status(out: Path, cell: Cell) -> CellStatus:
         status.finished_tasks, status.tasks = results.finished_tasks, len(results.task_ids)
         status.evaluations = len(results.evaluations)
         status.state = "done" if results.finished_tasks == len(results.task_ids) else "partial"
+        changed = request_differences(cell_request(spec, cell, out), results)
+        if changed:
+            status.state = "mismatched"
+            status.reason = (f"holds a run started with other settings ({'; '.join(changed)}, cell → stored): "
+                             "move it away to run the cell")
+            return status
     if status.state != "done" and is_running(run_dir):
         status.state = "running"
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
@@ -277,7 +301,7 @@ def run_cells(spec: SweepSpec, out: Path, max_parallel: int | None = None, on_do
     Ray tasks, ``max_parallel`` at a time (default: as many as the cluster's CPUs take)."""
     if max_parallel is not None and max_parallel < 1:
         raise T2SError(f"--max-parallel must be at least 1, not {max_parallel}")
-    todo = [c for c in spec.cells() if cell_status(out, c).state not in ("done", "running")]
+    todo = [c for c in spec.cells() if cell_status(spec, out, c).state not in ("done", "running", "mismatched")]
     limit = max_parallel or (len(todo) if ray else 1)
     with ThreadPoolExecutor(max_workers=max(1, limit)) as threads:
         submit = (_ray_submitter(spec, out, ray, cpus_per_cell, retries) if ray
@@ -292,8 +316,8 @@ def run_cells(spec: SweepSpec, out: Path, max_parallel: int | None = None, on_do
                 cell = running.pop(future)
                 if future.exception() is not None:
                     _record_failure(Path(out) / cell.name, future.exception())
-                on_done(cell_status(out, cell))
-    return [cell_status(out, c) for c in spec.cells()]
+                on_done(cell_status(spec, out, cell))
+    return [cell_status(spec, out, c) for c in spec.cells()]
 
 
 def _record_outcome(run_dir: Path, returncode: int) -> None:
@@ -321,4 +345,5 @@ def _record_failure(run_dir: Path, error: BaseException) -> None:
 
 def finished_runs(out: Path) -> list[Path]:
     """The run directories of the sweep's finished cells, in the spec's order."""
-    return [Path(out) / c.name for c in load_spec(out).cells() if cell_status(out, c).state == "done"]
+    spec = load_spec(out)
+    return [Path(out) / c.name for c in spec.cells() if cell_status(spec, out, c).state == "done"]

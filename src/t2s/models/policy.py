@@ -57,6 +57,9 @@ VisualForm = Literal["pooled", "map"]
 CHECKPOINT_FORMAT = "t2s-policy/1"
 
 
+GMM_ONLY = ("modes", "min_std")  # the GMM head's own settings: no other head reads them
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """Sizes and choices of the policy; the defaults are LIBERO's ResNet-T sizes.
@@ -122,6 +125,11 @@ class PolicyConfig:
         if name not in PROFILES:
             raise T2SError(f"unknown policy profile {name!r}; choose one of: {', '.join(PROFILES)}")
         return cls(**{**PROFILES[name], **overrides})
+
+    def in_effect(self) -> dict[str, Any]:
+        """The settings this policy's behaviour depends on: without the GMM head, its own
+        (``GMM_ONLY``) are left out, so configs that differ only there give the same run."""
+        return {k: v for k, v in asdict(self).items() if self.head == "gmm" or k not in GMM_ONLY}
 
     def view_shape(self) -> tuple[int, ...]:
         """Per step and camera: ``(visual_dim,)`` pooled or ``(map_tokens, visual_dim)``."""
