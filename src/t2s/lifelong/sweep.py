@@ -59,6 +59,10 @@ class Cell:
     task: int | None = None  # a one-task run of this task id (``--each-task``); None: the spec's tasks
     order: str = "default"  # the task order: ``default`` or ``shuffle:<seed>`` (``t2s run --order``)
 
+    def tasks(self, spec: SweepSpec) -> str | None:
+        """The cell's ``--tasks``: its one task, or the spec's (None: all)."""
+        return spec.tasks if self.task is None else str(self.task)
+
     @property
     def name(self) -> str:
         """``<suite>[/task<K>]/<algo>[_<option>-<value>…][_order-shuffle<N>]/seed<S>``: the cell's directory."""
@@ -156,7 +160,7 @@ def cell_command(spec: SweepSpec, cell: Cell, out: Path) -> list[str]:
         return [*command, "--resume", str(run_dir)]
     command += ["--suite", cell.suite, "--algo", cell.algo, "--profile", spec.profile, "--seed", str(cell.seed),
                 "--data", spec.data[cell.suite], "--out", str(run_dir)]
-    tasks = spec.tasks if cell.task is None else str(cell.task)
+    tasks = cell.tasks(spec)
     command += ["--tasks", tasks] if tasks else []
     if cell.order != "default":
         command += ["--order", "shuffle", "--order-seed", cell.order.partition(":")[2]]
@@ -186,8 +190,7 @@ def cell_request(spec: SweepSpec, cell: Cell, out: Path) -> RunRequest:
     from t2s.envs.suites import task_order
 
     order, _, order_seed = cell.order.partition(":")
-    tasks = spec.tasks if cell.task is None else str(cell.task)
-    return RunRequest(cell.suite, cell.algo, task_order(cell.suite, tasks, order, int(order_seed or 0)),
+    return RunRequest(cell.suite, cell.algo, task_order(cell.suite, cell.tasks(spec), order, int(order_seed or 0)),
                       Path(spec.data[cell.suite]), Path(out) / cell.name,
                       run_config(spec.profile, cell.seed, spec.overrides), dict(cell.options))
 
