@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 from pathlib import Path
 
 from t2s.lifelong.results import RunResults
@@ -32,12 +33,14 @@ ABLATION_T2S_CELLS = 5 * SEEDS  # μ 0.1, μ 0.5, task-id guidance, naive tokens
 def cell_cost(run: RunResults) -> dict[str, float]:
     """Hours of one finished run: training, evaluation, and their sum; plus the unit costs."""
     ledger = run.time_ledger()
-    epochs = sum(len(task) for task in run.train)
+    epoch_s = [epoch["seconds"] for task in run.train for epoch in task]
+    # The median epoch: an epoch during which the run was paused or shared the cores is an outlier, not a cost.
+    s_per_epoch = statistics.median(epoch_s) if epoch_s else 0.0
+    train_s = s_per_epoch * len(epoch_s)
     rolled = [e for e in run.evaluations if e.reused_from is None]
     episodes = sum(e.episodes for e in rolled)
-    return {"train_h": ledger["training_s"] / 3600, "eval_h": ledger["evaluation_s"] / 3600,
-            "total_h": (ledger["training_s"] + ledger["evaluation_s"]) / 3600,
-            "s_per_epoch": ledger["training_s"] / max(epochs, 1),
+    return {"train_h": train_s / 3600, "eval_h": ledger["evaluation_s"] / 3600,
+            "total_h": (train_s + ledger["evaluation_s"]) / 3600, "s_per_epoch": s_per_epoch,
             "s_per_episode": ledger["evaluation_s"] / max(episodes, 1),
             "rolled_out": ledger["rolled_out"], "copied": ledger["copied"]}
 
@@ -77,9 +80,10 @@ def main() -> None:
         f"Machine of the measured runs: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
         "(a cell uses both: 2 env workers and the policy). Command: `.venv/bin/python benchmarks/capacity_plan.py "
         + " ".join(str(d) for d in args.runs) + f" --nodes {args.nodes}`.", "",
-        "One cell = one lifelong run of one suite (10 tasks), laptop profile. Seconds are those the runs stored; "
-        "where a run shared the machine with other jobs (the SEQUENTIAL run below did, and its processes were "
-        "paused twice) they are an upper bound:", "",
+        "One cell = one lifelong run of one suite (10 tasks), laptop profile. Training: the run's median epoch × "
+        "its epochs, so epochs during which it was paused or shared the cores do not count. Evaluation: the "
+        "seconds the run stored, an upper bound where it shared the machine with other jobs (every run below "
+        "did at times, and was paused for benchmarks):", "",
         "| method | s / epoch | s / episode | evaluations rolled out | copied | training h | evaluation h | "
         "cell h | source |", "|---|---|---|---|---|---|---|---|---|", *rows, "",
         f"The grid: {SUITES} suites × {len(METHODS)} methods × {SEEDS} seeds = {SUITES * len(METHODS) * SEEDS} "
