@@ -204,28 +204,37 @@ def test_sanity_checks_mark_what_holds_and_what_contradicts_the_paper(tmp_path: 
     assert "t2s" not in section and "multitask" not in section
 
 
-def _single(tmp: Path, name: str, algo: str, seed: int, task: int, rate: float) -> Path:
-    """A finished one-task run (a cell of ``t2s sweep --each-task``) with success ``rate``."""
-    config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30}}
+def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: list[bool]) -> Path:
+    """A finished one-task run (a cell of ``t2s sweep --each-task``) whose episode i, from init
+    state i, succeeded as ``successes[i]``."""
+    config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": len(successes), "max_steps": 30}}
     run = RunResults("libero_goal", algo, [task], ["a"], config, seed, {"git_commit": "abc"}, finished_tasks=1)
     run.train.append([{"epoch": 2, "loss": 0.1, "seconds": 60.0, "samples": 100}])
-    run.evaluations += [Evaluation(0, 2, 0, 10, round(10 * rate), seconds=30.0),
-                        Evaluation(0, None, 0, 10, round(10 * rate), reused_from={"after_task": 0, "epoch": 2})]
+    episodes = [{"episode": i, "seed": i, "success": ok, "steps": 10 if ok else 30, "failure": "" if ok else "timeout"}
+                for i, ok in enumerate(successes)]
+    rolled = Evaluation(0, 2, 0, len(successes), sum(successes), episode_results=episodes, seconds=30.0)
+    run.evaluations += [rolled, Evaluation(0, None, 0, len(successes), sum(successes), episode_results=episodes,
+                                           reused_from={"after_task": 0, "epoch": 2})]
     run.save(tmp / name)
     return tmp / name
 
 
 def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_table_one(tmp_path: Path):
-    singles = [_single(tmp_path, "t3s0", "t2s", 0, 3, 0.8), _single(tmp_path, "t3s1", "t2s", 1, 3, 0.6),
-               _single(tmp_path, "t8s0", "t2s", 0, 8, 0.9), _single(tmp_path, "q3s0", "sequential", 0, 3, 0.7)]
+    """20 episodes alone, 10 (states 0–9) lifelong: the gap counts the one-task episodes of states 0–9 only."""
+    ok, ko = [True], [False]
+    singles = [_single(tmp_path, "t3s0", "t2s", 0, 3, ok * 10 + ok * 6 + ko * 4),  # 80 %, 100 % on states 0–9
+               _single(tmp_path, "t3s1", "t2s", 1, 3, ok * 6 + ko * 4 + ok * 6 + ko * 4),  # 60 %, 60 %
+               _single(tmp_path, "t8s0", "t2s", 0, 8, ok * 9 + ko + ok * 9 + ko),  # 90 %, 90 %
+               _single(tmp_path, "q3s0", "sequential", 0, 3, ok * 14 + ko * 6)]  # 70 %
     lifelong = _run(tmp_path, "t2s", "t2s", 0, [[0.8], [0.8, 0.9]])  # task 8 first (80 %), then task 3 (90 %)
     text = write_report([*singles, lifelong], tmp_path / "report").read_text()
     table_one = text.split("## Single-task success")[0]
     assert "| t2s | 85.0 | " in table_one and "| sequential |" not in table_one  # one-task runs never averaged in
-    assert "Episodes per evaluation: 10 (one-task runs), 10 (lifelong runs)." in text
-    assert "| libero_goal task | sequential single | t2s single | t2s lifelong | t2s Δ |" in text
-    assert "| 3 | 70 | 70 ± 10 (n=2) | 90 | +20 |" in text
-    assert "| 8 |  | 90 | 80 | -10 |" in text
-    assert "| mean over tasks | 70.0 | 80.0 | 85.0 | 5.0 |" in text
+    assert "One-task runs of libero_goal roll out init states 0–19." in text
+    assert ("| libero_goal task | sequential single | t2s single | t2s lifelong | t2s single on states 0–9 | t2s Δ |"
+            in text)
+    assert "| 3 | 70 | 70 ± 10 (n=2) | 90 | 80 ± 20 (n=2) | +10 |" in text
+    assert "| 8 |  | 90 | 80 | 90 | -10 |" in text
+    assert "| mean over tasks | 70.0 | 80.0 | 85.0 | 85.0 | 0.0 |" in text
     assert len(_run_sections(text)) == 1  # the lifelong run's; each one-task run is one line
-    assert f"- `{singles[1]}`: t2s on libero_goal task 3, seed 1, 60 % of 10 episodes" in text
+    assert f"- `{singles[1]}`: t2s on libero_goal task 3, seed 1, 60 % of 20 episodes" in text

@@ -7,6 +7,10 @@ own table: per suite and task, each method's mean ± standard error over its one
 (seeds), and, where the report also holds lifelong runs of that method, the task's lifelong
 diagonal (``final`` reading) and its gap to the single-task number — how much of what the
 method learns alone it keeps learning in the middle of a task sequence.
+
+The gap compares like with like: a lifelong run usually rolls out fewer episodes (init
+states 0–9 against 0–19), so the single-task side of it counts only the one-task runs'
+episodes from the lifelong runs' init states.
 """
 
 from __future__ import annotations
@@ -16,13 +20,28 @@ from collections import defaultdict
 from t2s.lifelong.results import RunResults
 from t2s.report.summary import mean_se
 
-INTRO = ("Success in % of one-task runs (mean ± standard error over seeds, n runs) with the trained policy; "
+INTRO = ("Success in % of one-task runs with the trained policy (mean ± standard error over seeds, n runs); "
          "*lifelong*: the same method's diagonal r[m][m] for that task in the report's lifelong runs (`final` "
-         "reading, mean over them), and Δ = lifelong − single.")
+         "reading, mean over them); *single on those states*: the one-task runs' episodes from the lifelong "
+         "runs' init states only; Δ = lifelong − single on those states.")
 
 
 def is_single_task(run: RunResults) -> bool:
     return len(run.task_ids) == 1
+
+
+def _states(run: RunResults) -> range:
+    """The init states a run's evaluations roll out."""
+    first = run.config["eval"].get("first_state", 0)
+    return range(first, first + run.config["eval"]["episodes"])
+
+
+def _rate_on(run: RunResults, states: range) -> float | None:
+    """A one-task run's final success (%) over its episodes from ``states`` (None: none)."""
+    final = next(e for e in run.evaluations if e.epoch is None)
+    first = _states(run).start
+    hits = [ep["success"] for ep in final.episode_results if first + ep["episode"] in states]
+    return 100 * sum(hits) / len(hits) if hits else None
 
 
 def _cell(values: list[float]) -> str:
@@ -32,61 +51,68 @@ def _cell(values: list[float]) -> str:
     return f"{mean:.0f}" if len(values) == 1 else f"{mean:.0f} ± {se:.0f} (n={len(values)})"
 
 
-def _lifelong_diagonals(runs: list[RunResults]) -> dict[tuple[str, int, str], list[float]]:
-    """(suite, task id, method label) -> the task's final-reading diagonal in each lifelong run (%)."""
-    out: dict[tuple[str, int, str], list[float]] = defaultdict(list)
+def _lifelong(runs: list[RunResults]) -> tuple[dict[tuple[str, int, str], list[float]], dict[tuple[str, str], range]]:
+    """(suite, task id, method) -> the task's final-reading diagonal (%) in each lifelong run;
+    (suite, method) -> the init states all those runs rolled out (their intersection)."""
+    diagonals: dict[tuple[str, int, str], list[float]] = defaultdict(list)
+    states: dict[tuple[str, str], range] = {}
     for run in runs:
         if is_single_task(run) or run.joint:
             continue
         matrix = run.matrix()
         for m, task in enumerate(run.task_ids):
             if m < len(matrix) and matrix[m][m] is not None:
-                out[(run.suite, task, run.label)].append(100 * matrix[m][m])
-    return out
+                diagonals[(run.suite, task, run.label)].append(100 * matrix[m][m])
+        mine, seen = _states(run), states.get((run.suite, run.label))
+        states[(run.suite, run.label)] = mine if seen is None else range(max(mine.start, seen.start),
+                                                                          min(mine.stop, seen.stop))
+    return diagonals, states
+
+
+def _columns(method: str, states: range) -> tuple[str, str, str]:
+    """A compared method's three columns: lifelong, single on the lifelong states, Δ."""
+    return f"{method} lifelong", f"{method} single on states {states.start}–{states.stop - 1}", f"{method} Δ"
 
 
 def single_task_md(runs: list[RunResults]) -> list[str]:
     """The report's single-task section (empty without one-task runs)."""
-    single: dict[tuple[str, int, str], list[float]] = defaultdict(list)
-    episodes: set[int] = set()
+    single: dict[tuple[str, int, str], list[RunResults]] = defaultdict(list)
     for run in runs:
         if is_single_task(run):
-            single[(run.suite, run.task_ids[0], run.label)].append(100 * run.matrix()[0][0])
-            episodes.add(run.config["eval"]["episodes"])
+            single[(run.suite, run.task_ids[0], run.label)].append(run)
     if not single:
         return []
-    lifelong = _lifelong_diagonals(runs)
-    lifelong_episodes = {r.config["eval"]["episodes"] for r in runs if not is_single_task(r) and not r.joint}
-    counts = f"Episodes per evaluation: {', '.join(map(str, sorted(episodes)))} (one-task runs)"
-    if lifelong_episodes:
-        counts += f", {', '.join(map(str, sorted(lifelong_episodes)))} (lifelong runs)"
-    parts = ["## Single-task success", "", f"{INTRO} {counts}.", ""]
+    diagonals, lifelong_states = _lifelong(runs)
+    parts = ["## Single-task success", "", INTRO, ""]
     for suite in sorted({s for s, _, _ in single}):
         methods = sorted({m for s, _, m in single if s == suite})
         tasks = sorted({t for s, t, _ in single if s == suite})
-        with_lifelong = [m for m in methods if any((suite, t, m) in lifelong for t in tasks)]
-        header = [f"{m} single" for m in methods] + [f"{m} {col}" for m in with_lifelong for col in ("lifelong", "Δ")]
+        alone_states = {_states(r) for (s, _, _), rs in single.items() if s == suite for r in rs}
+        compared = [m for m in methods if (suite, m) in lifelong_states]
+        header = [f"{m} single" for m in methods]
+        for m in compared:
+            header += _columns(m, lifelong_states[(suite, m)])
         lines = [f"| {suite} task | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]
-        means: dict[str, list[float]] = defaultdict(list)  # column -> per-task means, for the mean row
+        means: dict[str, list[float]] = defaultdict(list)  # column -> its per-task means, for the mean row
         for task in tasks:
-            cells = []
+            row: dict[str, list[float]] = {}
             for m in methods:
-                values = single.get((suite, task, m), [])
-                cells.append(_cell(values))
-                if values:
-                    means[f"{m} single"].append(mean_se(values)[0])
-            for m in with_lifelong:
-                alone, kept = single.get((suite, task, m), []), lifelong.get((suite, task, m), [])
-                cells.append(_cell(kept))
+                row[f"{m} single"] = [100 * r.matrix()[0][0] for r in single.get((suite, task, m), [])]
+            for m in compared:
+                states = lifelong_states[(suite, m)]
+                kept = diagonals.get((suite, task, m), [])
+                alone = [v for r in single.get((suite, task, m), []) if (v := _rate_on(r, states)) is not None]
                 if kept and alone:
-                    gap = mean_se(kept)[0] - mean_se(alone)[0]
-                    cells.append(f"{gap:+.0f}")
-                    means[f"{m} lifelong"].append(mean_se(kept)[0])
-                    means[f"{m} Δ"].append(gap)
-                else:
-                    cells.append("")
+                    lifelong, on_states, gap = _columns(m, states)
+                    row[lifelong], row[on_states], row[gap] = kept, alone, [mean_se(kept)[0] - mean_se(alone)[0]]
+            for column, values in row.items():
+                if values:
+                    means[column].append(mean_se(values)[0])
+            cells = [(f"{row[c][0]:+.0f}" if c.endswith(" Δ") else _cell(row[c])) if row.get(c) else ""
+                     for c in header]
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
-        mean_row = [f"{sum(v) / len(v):.1f}" if (v := means.get(col)) else "" for col in header]
+        mean_row = [f"{sum(v) / len(v):.1f}" if (v := means.get(c)) else "" for c in header]
         lines.append("| mean over tasks | " + " | ".join(mean_row) + " |")
-        parts += [*lines, ""]
+        ranges = ", ".join(f"{r.start}–{r.stop - 1}" for r in sorted(alone_states, key=lambda r: r.start))
+        parts += [f"One-task runs of {suite} roll out init states {ranges}.", "", *lines, ""]
     return parts
