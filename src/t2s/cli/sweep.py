@@ -107,7 +107,7 @@ def sweep(
 
 @app.command()
 def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
-    """Every cell: done, running, failed (with the reason), partial or pending, and its progress."""
+    """Every cell: done, running, failed or mismatched (with the reason), partial or pending, and its progress."""
     from t2s.lifelong.sweep import cell_status, load_spec
 
     spec = load_spec(out)
