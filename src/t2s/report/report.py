@@ -16,7 +16,7 @@ from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
-from t2s.report.single_task import is_single_task, single_task_md
+from t2s.report.single_task import eval_states, is_single_task, single_task_md
 from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
@@ -229,8 +229,8 @@ def _single_task_runs_md(run_dirs: list[Path], runs: list[RunResults]) -> list[s
 
 
 def _states(evaluation: dict) -> str:
-    first = evaluation.get("first_state", 0)
-    return f", init states {first}–{first + evaluation['episodes'] - 1}" if first else ""
+    states = eval_states(evaluation)
+    return f", init states {states.start}–{states.stop - 1}" if states.start else ""
 
 
 def _selection(config: dict) -> str:

@@ -30,10 +30,14 @@ def is_single_task(run: RunResults) -> bool:
     return len(run.task_ids) == 1
 
 
+def eval_states(evaluation: dict) -> range:
+    """The init states a stored ``eval`` config rolls out (``first_state`` absent: 0)."""
+    first = evaluation.get("first_state", 0)
+    return range(first, first + evaluation["episodes"])
+
+
 def _states(run: RunResults) -> range:
-    """The init states a run's evaluations roll out."""
-    first = run.config["eval"].get("first_state", 0)
-    return range(first, first + run.config["eval"]["episodes"])
+    return eval_states(run.config["eval"])
 
 
 def _rate_on(run: RunResults, states: range) -> float | None:
