@@ -6,7 +6,12 @@ batch 64, AdamW at --lr) and reports the per-dimension MSE of the greedy action 
 This separates "cannot learn" from "learns but fails in closed loop". Closed-loop success
 is measured with `t2s train` + `t2s eval`. Writes benchmarks/results/policy_fit.md.
 
-Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos_action_noise0.1/libero_goal --task 8 [--epochs 3]
+Each variant is fitted once per --seeds value (the initial weights and the batch order);
+the table gives the mean over seeds ± its standard error, so a difference between two
+variants can be read against the spread of one.
+
+Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos_action_noise0.1/libero_goal --tasks 8 [--epochs 3]
+      [--seeds 0,1,2] [--variants l2_gelu,l2_gelu_pool10,twin]
 """
 
 from __future__ import annotations
@@ -26,30 +31,31 @@ from t2s.lifelong.trainer import train_task
 from t2s.models import LinearPolicy, PolicyConfig, T2SPolicy
 
 RESULTS = Path(__file__).resolve().parent / "results"
-#: name -> (architecture, policy overrides, tasks the T2S pools plan for). A pool planned
-#: for 10 tasks gives the first task the j tokens most similar to its instruction out of
-#: 10·j, as in a lifelong run; planned for 1 task, all of them (as `t2s train`).
+#: key -> (table name, architecture, policy overrides, tasks the T2S pools plan for). A pool
+#: planned for 10 tasks gives the first task the j tokens most similar to its instruction
+#: out of 10·j, as in a lifelong run; planned for 1 task, all of them (as `t2s train`).
 VARIANTS = {
-    "T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)":
-        ("t2s", {"normalisation": "softmax"}, 1),
-    "T2S, L2-norm + GeLU (Tokenformer's other Θ)": ("t2s", {"normalisation": "l2_gelu"}, 1),
-    "T2S, softmax, first task of a pool planned for 10": ("t2s", {"normalisation": "softmax"}, 10),
-    "T2S, L2-norm + GeLU, first task of a pool planned for 10": ("t2s", {"normalisation": "l2_gelu"}, 10),
-    "Linear twin": ("linear", {}, 1),
+    "softmax": ("T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)", "t2s",
+                {"normalisation": "softmax"}, 1),
+    "l2_gelu": ("T2S, L2-norm + GeLU (Tokenformer's other Θ)", "t2s", {"normalisation": "l2_gelu"}, 1),
+    "softmax_pool10": ("T2S, softmax, first task of a pool planned for 10", "t2s", {"normalisation": "softmax"}, 10),
+    "l2_gelu_pool10": ("T2S, L2-norm + GeLU, first task of a pool planned for 10", "t2s",
+                       {"normalisation": "l2_gelu"}, 10),
+    "twin": ("Linear twin", "linear", {}, 1),
 }
 
 
-def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int,
-        lr: float) -> tuple[np.ndarray, float, float]:
+def fit(features, kind: str, overrides: dict, num_tasks: int, epochs: int, lr: float,
+        seed: int) -> tuple[np.ndarray, float, float]:
     config = PolicyConfig.profile("laptop", **overrides)
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     policy = T2SPolicy(config, num_tasks) if kind == "t2s" else LinearPolicy(config)
     policy.fit_proprio_normalisation(features.proprio)
     if kind == "t2s":
         policy.add_task(0, features.language)
     data = WindowDataset({0: features}, config.history, config.chunk)
     start = time.perf_counter()
-    stats = train_task(policy, 0, data, fit_config(epochs, lr), np.random.default_rng(0))
+    stats = train_task(policy, 0, data, fit_config(epochs, lr), np.random.default_rng(seed))
     return greedy_mse(policy, data, 0), stats[-1].loss, time.perf_counter() - start
 
 
@@ -70,32 +76,58 @@ def greedy_mse(policy, data: WindowDataset, task: int) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, required=True)
-    parser.add_argument("--task", type=int, default=None, help="Task id in the directory (default: the first).")
+    parser.add_argument("--tasks", default=None, help="Comma-separated task ids in the directory (default: the first).")
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seeds", default="0", help="Comma-separated seeds; the table gives mean ± SE over them.")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"Comma-separated, of {', '.join(VARIANTS)}.")
     args = parser.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown --variants {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
     torch.set_num_threads(1)
-    tasks = load_features(args.data)
-    features = next(f for f in tasks if args.task is None or f.task_id == args.task)
-    variance = features.actions.var(0)
+    available = load_features(args.data)
+    wanted = None if args.tasks is None else [int(t) for t in args.tasks.split(",")]
+    tasks = [f for f in available if f.task_id in (wanted or [available[0].task_id])]
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         "# Policy fit: greedy action MSE on training windows", "",
-        f"Data: {features.suite} task {features.task_id} ({len(features.lengths)} demos); laptop profile (MSE head), "
-        f"{args.epochs} epochs, lr {args.lr}, batch 64; load average {load}.",
-        f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} --task {features.task_id} "
-        f"--epochs {args.epochs} --lr {args.lr}`", "",
-        "| variant | MSE x, y, z | MSE gripper | mean MSE (7 dims) | final loss | train s |",
-        "|---|---|---|---|---|---|",
-        f"| predicting the mean (action variance) | {', '.join(f'{v:.3f}' for v in variance[:3])} | "
-        f"{variance[6]:.3f} | {variance.mean():.4f} | | |",
+        f"Data: {tasks[0].suite} tasks {', '.join(str(f.task_id) for f in tasks)} (each its own demos, fitted "
+        f"alone); laptop profile (MSE head), {args.epochs} epochs, lr {args.lr}, batch 64, seeds {args.seeds}; "
+        f"load average {load}.",
+        f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} "
+        f"--tasks {','.join(str(f.task_id) for f in tasks)} --epochs {args.epochs} --lr {args.lr} "
+        f"--seeds {args.seeds} --variants {args.variants}`", "",
+        "Cells: mean over seeds ± standard error; per task, the variant's mean MSE over the 7 action dims "
+        "(x, y, z and gripper alone in the detail table below).", "",
+        "| variant | " + " | ".join(f"task {f.task_id} mean MSE" for f in tasks) + " | final loss | train s |",
+        "|---|" + "---|" * (len(tasks) + 2),
+        "| predicting the mean (action variance) | "
+        + " | ".join(f"{f.actions.var(0).mean():.4f}" for f in tasks) + " | | |",
     ]
-    for name, (kind, overrides, num_tasks) in VARIANTS.items():
-        err, loss, seconds = fit(features, kind, overrides, num_tasks, args.epochs, args.lr)
-        lines.append(f"| {name} | {', '.join(f'{v:.3f}' for v in err[:3])} | {err[6]:.3f} | {err.mean():.4f} | "
-                     f"{loss:.3f} | {seconds:.0f} |")
+    detail = ["", "| task | variant | MSE x, y, z | MSE gripper |", "|---|---|---|---|"]
+    for key in variants:
+        name, kind, overrides, num_tasks = VARIANTS[key]
+        cells, losses, seconds = [], [], []
+        for features in tasks:
+            runs = [fit(features, kind, overrides, num_tasks, args.epochs, args.lr, seed) for seed in seeds]
+            errors = np.stack([err for err, _, _ in runs])
+            cells.append(mean_se(errors.mean(1)))
+            losses += [loss for _, loss, _ in runs]
+            seconds += [s for _, _, s in runs]
+            mean = errors.mean(0)
+            xyz = ", ".join(f"{v:.3f}" for v in mean[:3])
+            detail.append(f"| {features.task_id} | {name} | {xyz} | {mean[6]:.3f} |")
+        lines.append(f"| {name} | {' | '.join(cells)} | {np.mean(losses):.3f} | {np.median(seconds):.0f} |")
         print(lines[-1], flush=True)
-    write_results("policy_fit.md", lines)
+    write_results("policy_fit.md", lines + detail)
+
+
+def mean_se(values: np.ndarray) -> str:
+    se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+    return f"{values.mean():.4f} ± {se:.4f}"
 
 
 def write_results(name: str, lines: list[str]) -> None:

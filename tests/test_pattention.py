@@ -194,6 +194,27 @@ def test_output_is_the_formula_over_the_selected_tokens(normalisation):
     torch.testing.assert_close(layer(x, 1), expected)
 
 
+def test_l2_gelu_key_scale_leaves_the_function_and_sets_only_how_fast_training_turns_the_keys():
+    def layer(key_std: float) -> Pattention:
+        torch.manual_seed(5)  # the same draws, scaled
+        made = Pattention(PattentionConfig(d_in=8, d_out=4, n_tokens=12, num_tasks=1, key_std=key_std))
+        made.add_task(0, task_embeddings(1, seed=5)[0])
+        return made
+
+    small, large = layer(0.02), layer(0.1)
+    torch.testing.assert_close(small.key_blocks[0] * 5, large.key_blocks[0])
+    x = torch.randn(16, 8)
+    torch.testing.assert_close(small(x, 0), large(x, 0))  # Θ divides the scores by their norm
+    for model in (small, large):
+        optimizer = torch.optim.Adam(model.trainable_parameters(), lr=1e-2)
+        for _ in range(5):
+            optimizer.zero_grad()
+            model(x, 0).square().mean().backward()
+            optimizer.step()
+    turned = [F.cosine_similarity(m.key_blocks[0], m.fresh_keys, dim=1).mean() for m in (small, large)]
+    assert turned[0] < turned[1]  # Adam's steps are about lr whatever the size: small keys turn further
+
+
 def test_frozen_tokens_are_gathered_once_and_follow_every_change_between_evaluations():
     """Inside ``frozen`` a task's gathered tokens are reused as they are; an evaluation
     after a training step, a restored block or a load gathers them afresh, so its output

@@ -153,3 +153,16 @@ def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():
     gmm = profile("smoke").with_overrides(policy={"head": "gmm"})
     assert gmm.differences(gmm.with_overrides(policy={"min_std": 1e-4})) == ["policy.min_std: 0.05 → 0.0001"]
     assert mse.differences(gmm) == ["policy.head: 'mse' → 'gmm'"]
+
+
+def test_pool_settings_make_another_t2s_run_but_not_another_twin_run():
+    from t2s.lifelong.config import profile
+    from t2s.models.policy import POOL_ONLY, LinearPolicy, T2SPolicy
+
+    base = profile("smoke")
+    other = base.with_overrides(policy={"mu": 0.5, "key_std": 0.3})
+    assert base.differences(other, unread=LinearPolicy.unread) == []
+    assert base.differences(other, unread=T2SPolicy.unread) == ["policy.mu: 0.9 → 0.5", "policy.key_std: 0.02 → 0.3"]
+    softmax = base.with_overrides(policy={"normalisation": "softmax"})  # softmax keys are unit whatever key_std
+    assert softmax.differences(softmax.with_overrides(policy={"key_std": 0.3})) == []
+    assert set(POOL_ONLY) <= {f for f in base.policy.in_effect()}

@@ -7,6 +7,7 @@ config, so a result can always be traced to the exact settings that made it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -114,11 +115,12 @@ class RunConfig:
         except (KeyError, TypeError) as err:
             raise T2SError(f"the stored run config does not fit this version of t2s ({err})") from None
 
-    def differences(self, other: RunConfig) -> list[str]:
-        """``section.field: mine → other's`` for every setting in effect that differs (a GMM
-        setting counts only where both policies have that head: ``PolicyConfig.in_effect``)."""
+    def differences(self, other: RunConfig, unread: Sequence[str] = ()) -> list[str]:
+        """``section.field: mine → other's`` for every setting in effect that differs
+        (``PolicyConfig.in_effect``: a GMM setting counts only where both policies have that
+        head; ``unread``, the policy class's ``Policy.unread``, never counts)."""
         mine, theirs = self.to_dict(), other.to_dict()
-        mine["policy"], theirs["policy"] = self.policy.in_effect(), other.policy.in_effect()
+        mine["policy"], theirs["policy"] = self.policy.in_effect(unread), other.policy.in_effect(unread)
         out = [f"{k}: {mine[k]!r} → {theirs[k]!r}" for k in ("profile", "seed") if mine[k] != theirs[k]]
         for section in ("policy", "train", "eval"):
             out += [f"{section}.{k}: {v!r} → {theirs[section][k]!r}" for k, v in mine[section].items()

@@ -364,12 +364,12 @@ def _sampling_seed(seed: int, after_task: int, epoch: int | None, task: int) -> 
 def request_differences(req: RunRequest, results: RunResults) -> list[str]:
     """``what: requested → stored`` for every way the stored run differs from ``req``."""
     stored = RunConfig.from_dict(results.config)
-    requested = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options).config
+    algo = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)
     changed = [f"{name}: {mine!r} → {theirs!r}" for name, mine, theirs in (
         ("suite", req.suite, results.suite), ("algo", req.algo, results.algo),
         ("tasks", list(req.task_ids), results.task_ids), ("algo options", dict(req.algo_options), results.algo_options),
     ) if mine != theirs]
-    return changed + requested.differences(stored)
+    return changed + algo.config.differences(stored, unread=algo.policy.unread)
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:

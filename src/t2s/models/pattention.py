@@ -41,13 +41,12 @@ from t2s.dataclass_checks import INIT_ONLY, check_choices, stored_differences
 
 Normalisation = Literal["softmax", "l2_gelu"]
 Guidance = Literal["language", "task_id", "naive"]
-# Key init per Θ. l2_gelu divides the scores by their norm, so Tokenformer's N(0, 0.02) only
-# sets how fast Adam turns the keys. A softmax needs scores of unit scale to start away
-# from uniform attention: unit keys, with the 1/√d_in of dot-product attention in the
-# forward pass. Tokenformer's 0.02 keys behind a matching 1/(0.02·√d_in) scale fit faster
-# at first but diverged in training (Adam's steps, about lr whatever a parameter's size,
-# are 50× larger relative to such keys; benchmarks/results/theta.md).
-KEY_STD = {"softmax": 1.0, "l2_gelu": 0.02}
+# A softmax needs scores of unit scale to start away from uniform attention: unit keys, with
+# the 1/√d_in of dot-product attention in the forward pass. Tokenformer's 0.02 keys behind a
+# matching 1/(0.02·√d_in) scale fit faster at first but diverged in training (Adam's steps,
+# about lr whatever a parameter's size, are 50× larger relative to such keys;
+# benchmarks/results/theta.md). l2_gelu's keys are ``PattentionConfig.key_std``.
+SOFTMAX_KEY_STD = 1.0
 
 
 @dataclass(frozen=True)
@@ -57,7 +56,7 @@ class PattentionConfig:
     ``normalisation``: Θ over each row of scores A = X Kᵀ, j the number of tokens in the call.
     ``softmax`` is the T2S paper's Θ (its Eq. 1) in the form Tokenformer's code gives it
     (``nonlinear_norm_func``, softmax branch: exp(A) / ‖exp(A)‖₁ · n, i.e. j·softmax) of the
-    scores scaled by 1/√d_in, with unit keys (``KEY_STD``): a plain softmax of the raw scores
+    scores scaled by 1/√d_in, with unit keys (``SOFTMAX_KEY_STD``): a plain softmax of the raw scores
     with Tokenformer's small keys starts at uniform attention, every map the mean of its
     values whatever the input, and never leaves it. ``l2_gelu`` is Tokenformer's other
     form, GeLU(√j · A / max(‖A‖₂, eps)).
@@ -70,7 +69,10 @@ class PattentionConfig:
     description of it ("only 10% of task-specific tokens"); its sweep is an ablation.
     ``n_layers`` and ``model_dim`` (default d_in) size Tokenformer's value init
     N(0, std = 2 / (n_layers·√model_dim)), divided by √j for softmax (j·softmax starts near the
-    sum of the j values); keys are N(0, 0.02) for l2_gelu, N(0, 1) for softmax.
+    sum of the j values); keys are N(0, 1) for softmax, N(0, key_std) for l2_gelu.
+    ``key_std``: l2_gelu divides the scores by their norm, so the keys' scale never reaches
+    the output; it sets how fast Adam turns them (its steps are about lr whatever a
+    parameter's size), so Tokenformer's 0.02 turns them fast relative to their size.
     ``seed`` fixes the language projection (embed_dim → d_in) and the task-id embeddings.
     """
 
@@ -85,6 +87,7 @@ class PattentionConfig:
     model_dim: int | None = field(default=None, metadata=INIT_ONLY)
     embed_dim: int = 384
     eps: float = 1e-6
+    key_std: float = field(default=0.02, metadata=INIT_ONLY)
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:
@@ -99,6 +102,8 @@ class PattentionConfig:
             )
         if not 0.0 <= self.mu <= 1.0:
             raise T2SError(f"PattentionConfig.mu must lie in [0, 1], got {self.mu}")
+        if self.key_std <= 0.0:
+            raise T2SError(f"PattentionConfig.key_std must be > 0, got {self.key_std}")
         check_choices(self)
 
     @property
@@ -133,7 +138,8 @@ class Pattention(nn.Module):
         value_std = 2.0 / (c.n_layers * math.sqrt(c.model_dim or c.d_in))
         if c.normalisation == "softmax":
             value_std /= math.sqrt(c.tokens_per_task)
-        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * KEY_STD[c.normalisation])
+        key_std = SOFTMAX_KEY_STD if c.normalisation == "softmax" else c.key_std
+        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * key_std)
         self.register_buffer("fresh_values", torch.randn(c.n_tokens, c.d_out) * value_std)
         generator = torch.Generator().manual_seed(c.seed)
         self.register_buffer("projection", torch.randn(c.embed_dim, c.d_in, generator=generator))

@@ -58,6 +58,7 @@ CHECKPOINT_FORMAT = "t2s-policy/1"
 
 
 GMM_ONLY = ("modes", "min_std")  # the GMM head's own settings: no other head reads them
+POOL_ONLY = ("mu", "normalisation", "guidance", "key_std")  # T2S's pools' settings: the twin reads none
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,8 @@ class PolicyConfig:
     ensembling did much better for frozen features in an early feasibility test).
     ``ensemble_decay``: ACT's m, weights exp(−m·i) with i = 0 the oldest prediction; 0 is
     the plain average.
-    ``mu``, ``normalisation``, ``guidance``: the Pattention pools' (``PattentionConfig``).
+    ``mu``, ``normalisation``, ``guidance``, ``key_std``: the Pattention pools'
+    (``PattentionConfig``; ``key_std`` is the l2_gelu keys' init std).
     ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax
     (``PattentionConfig``): both learn, but in closed loop the softmax policy succeeded in
     50 % of the episodes on three tasks against 83 % (benchmarks/results/theta.md).
@@ -105,6 +107,7 @@ class PolicyConfig:
     mu: float = 0.9
     normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
+    key_std: float = field(default=0.02, metadata={**INIT_ONLY, **absent(0.02)})
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:
@@ -113,10 +116,11 @@ class PolicyConfig:
             if f.type == "int" and value < 1 and f.name != "seed":
                 raise T2SError(f"PolicyConfig.{f.name} must be >= 1, got {value}")
         check_choices(self)
-        if not 0.0 <= self.dropout < 1.0 or self.ensemble_decay < 0.0 or self.min_std <= 0.0:
+        if (not 0.0 <= self.dropout < 1.0 or self.ensemble_decay < 0.0 or self.min_std <= 0.0
+                or self.key_std <= 0.0):
             raise T2SError(
-                f"PolicyConfig: dropout must lie in [0, 1), ensemble_decay be >= 0 and min_std > 0, "
-                f"got {self.dropout}, {self.ensemble_decay} and {self.min_std}"
+                f"PolicyConfig: dropout must lie in [0, 1), ensemble_decay be >= 0, min_std and key_std > 0, "
+                f"got {self.dropout}, {self.ensemble_decay}, {self.min_std} and {self.key_std}"
             )
 
     @classmethod
@@ -126,10 +130,14 @@ class PolicyConfig:
             raise T2SError(f"unknown policy profile {name!r}; choose one of: {', '.join(PROFILES)}")
         return cls(**{**PROFILES[name], **overrides})
 
-    def in_effect(self) -> dict[str, Any]:
-        """The settings this policy's behaviour depends on: without the GMM head, its own
-        (``GMM_ONLY``) are left out, so configs that differ only there give the same run."""
-        return {k: v for k, v in asdict(self).items() if self.head == "gmm" or k not in GMM_ONLY}
+    def in_effect(self, unread: Sequence[str] = ()) -> dict[str, Any]:
+        """The settings a policy's behaviour depends on, so configs that differ only elsewhere
+        give the same run: without the GMM head, its own (``GMM_ONLY``) are left out; so is
+        ``key_std`` under softmax (unit keys by its form) and what the policy class does not
+        read (``unread``: ``Policy.unread``, the twin's ``POOL_ONLY``)."""
+        skip = {*unread, *(() if self.head == "gmm" else GMM_ONLY), *(() if self.normalisation == "l2_gelu"
+                                                                      else ("key_std",))}
+        return {k: v for k, v in asdict(self).items() if k not in skip}
 
     def view_shape(self) -> tuple[int, ...]:
         """Per step and camera: ``(visual_dim,)`` pooled or ``(map_tokens, visual_dim)``."""
@@ -165,7 +173,7 @@ def pattention_factory(config: PolicyConfig, num_tasks: int) -> LayerFactory:
         return Pattention(PattentionConfig(
             d_in=d_in, d_out=d_out, n_tokens=tokens * num_tasks, num_tasks=num_tasks, mu=config.mu,
             normalisation=config.normalisation, guidance=config.guidance, n_layers=config.n_layers,
-            model_dim=config.d_model, embed_dim=config.language_dim, seed=next(seeds),
+            model_dim=config.d_model, embed_dim=config.language_dim, key_std=config.key_std, seed=next(seeds),
         ))
 
     return make
@@ -173,6 +181,9 @@ def pattention_factory(config: PolicyConfig, num_tasks: int) -> LayerFactory:
 
 class Policy(nn.Module):
     """The architecture (module docstring), with its maps from ``make``; see the subclasses."""
+
+    #: PolicyConfig fields this class never reads (``PolicyConfig.in_effect``).
+    unread: tuple[str, ...] = ()
 
     def __init__(self, config: PolicyConfig, make: LayerFactory, num_tasks: int | None) -> None:
         super().__init__()
@@ -472,6 +483,8 @@ class LinearPolicy(Policy):
     ``task`` arguments are accepted and ignored, so the runner calls both policies alike;
     ``num_tasks`` likewise (nothing here is planned per task).
     """
+
+    unread = POOL_ONLY
 
     def __init__(self, config: PolicyConfig, num_tasks: int | None = None) -> None:
         super().__init__(config, linear_factory, None)
