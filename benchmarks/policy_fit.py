@@ -37,7 +37,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 VARIANTS = {
     "softmax": ("T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)", "t2s",
                 {"normalisation": "softmax"}, 1),
-    "l2_gelu": ("T2S, L2-norm + GeLU (Tokenformer's other Θ)", "t2s", {"normalisation": "l2_gelu"}, 1),
+    "l2_gelu": ("T2S, L2-norm + GeLU (Tokenformer's other Θ; keys std 0.1, the default)", "t2s",
+                {"normalisation": "l2_gelu"}, 1),
+    "l2_gelu_key0.02": ("T2S, L2-norm + GeLU, Tokenformer's keys std 0.02", "t2s",
+                        {"normalisation": "l2_gelu", "key_std": 0.02}, 1),
     "softmax_pool10": ("T2S, softmax, first task of a pool planned for 10", "t2s", {"normalisation": "softmax"}, 10),
     "l2_gelu_pool10": ("T2S, L2-norm + GeLU, first task of a pool planned for 10", "t2s",
                        {"normalisation": "l2_gelu"}, 10),

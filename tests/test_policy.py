@@ -206,6 +206,30 @@ def test_a_checkpoint_from_before_the_std_floor_existed_loads_with_the_floor_it_
     assert RunConfig.from_dict(stored).policy.min_std == 1e-4
 
 
+def test_a_t2s_run_from_before_key_std_existed_reads_as_tokenformers_keys_and_resumes(tmp_path):
+    """Older versions drew l2_gelu keys at Tokenformer's 0.02: an old run's config reads as
+    that (so a sweep does not take it for today's recipe), and its checkpoint, whose keys
+    are trained values, loads into today's policy and acts exactly as saved."""
+    stored = profile("smoke").to_dict()
+    del stored["policy"]["key_std"]
+    old = RunConfig.from_dict(stored)
+    assert old.policy.key_std == 0.02
+    assert profile("smoke").differences(old, unread=T2SPolicy.unread) == ["policy.key_std: 0.1 → 0.02"]
+    assert profile("smoke").differences(old, unread=LinearPolicy.unread) == []
+    policy = T2SPolicy(config(key_std=0.02), num_tasks=2)
+    policy.add_task(0, instructions(1, seed=5)[0])
+    path = policy.save(tmp_path / "policy.pt")
+    state = torch.load(path, weights_only=False)
+    for key, extra in state["state_dict"].items():  # the policy's and every layer's stored config
+        if key.endswith("_extra_state"):
+            del extra["config"]["key_std"]
+    torch.save(state, path)
+    today = T2SPolicy(config(), num_tasks=2)
+    today.restore(path)
+    probe = policy.dummy_batch(3, policy.config.history, seed=1)
+    assert torch.equal(outputs(policy, probe, 0)["means"], outputs(today, probe, 0)["means"])
+
+
 @pytest.mark.parametrize(
     "change", [{"chunk": 3}, {"history": 3}, {"head": "mse"}, {"d_model": 8}, {"mu": 0.25}, {"visual": "pooled"}]
 )

@@ -162,7 +162,7 @@ def test_pool_settings_make_another_t2s_run_but_not_another_twin_run():
     base = profile("smoke")
     other = base.with_overrides(policy={"mu": 0.5, "key_std": 0.3})
     assert base.differences(other, unread=LinearPolicy.unread) == []
-    assert base.differences(other, unread=T2SPolicy.unread) == ["policy.mu: 0.9 → 0.5", "policy.key_std: 0.02 → 0.3"]
+    assert base.differences(other, unread=T2SPolicy.unread) == ["policy.mu: 0.9 → 0.5", "policy.key_std: 0.1 → 0.3"]
     softmax = base.with_overrides(policy={"normalisation": "softmax"})  # softmax keys are unit whatever key_std
     assert softmax.differences(softmax.with_overrides(policy={"key_std": 0.3})) == []
     assert set(POOL_ONLY) <= {f for f in base.policy.in_effect()}

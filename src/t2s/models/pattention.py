@@ -72,7 +72,8 @@ class PattentionConfig:
     sum of the j values); keys are N(0, 1) for softmax, N(0, key_std) for l2_gelu.
     ``key_std``: l2_gelu divides the scores by their norm, so the keys' scale never reaches
     the output; it sets how fast Adam turns them (its steps are about lr whatever a
-    parameter's size), so Tokenformer's 0.02 turns them fast relative to their size.
+    parameter's size), so Tokenformer's 0.02 turns them fast relative to their size; 0.1
+    fits as fast as the twin (``PolicyConfig``).
     ``seed`` fixes the language projection (embed_dim → d_in) and the task-id embeddings.
     """
 
@@ -87,7 +88,7 @@ class PattentionConfig:
     model_dim: int | None = field(default=None, metadata=INIT_ONLY)
     embed_dim: int = 384
     eps: float = 1e-6
-    key_std: float = field(default=0.02, metadata=INIT_ONLY)
+    key_std: float = field(default=0.1, metadata=INIT_ONLY)  # as PolicyConfig's (measured there): one default
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:

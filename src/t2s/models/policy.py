@@ -73,7 +73,9 @@ class PolicyConfig:
     ``ensemble_decay``: ACT's m, weights exp(−m·i) with i = 0 the oldest prediction; 0 is
     the plain average.
     ``mu``, ``normalisation``, ``guidance``, ``key_std``: the Pattention pools'
-    (``PattentionConfig``; ``key_std`` is the l2_gelu keys' init std).
+    (``PattentionConfig``). ``key_std`` 0.1, not Tokenformer's 0.02: with 0.02 T2S fitted its
+    demos slower than the twin and succeeded less alone (benchmarks/results/policy_fit.md,
+    docs/method.md §1).
     ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax
     (``PattentionConfig``): both learn, but in closed loop the softmax policy succeeded in
     50 % of the episodes on three tasks against 83 % (benchmarks/results/theta.md).
@@ -107,7 +109,7 @@ class PolicyConfig:
     mu: float = 0.9
     normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
-    key_std: float = field(default=0.02, metadata={**INIT_ONLY, **absent(0.02)})
+    key_std: float = field(default=0.1, metadata={**INIT_ONLY, **absent(0.02)})  # older versions: Tokenformer's
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:
