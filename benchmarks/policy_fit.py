@@ -11,7 +11,7 @@ the table gives the mean over seeds ± its standard error, so a difference betwe
 variants can be read against the spread of one.
 
 Run:  .venv/bin/python benchmarks/policy_fit.py --data data/demos_action_noise0.1/libero_goal --tasks 8 [--epochs 3]
-      [--seeds 0,1,2] [--variants l2_gelu,l2_gelu_pool10,twin]
+      [--seeds 0,1,2] [--variants l2_gelu,l2_gelu_pool10,twin] [--out policy_fit.md]
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 #: planned for 10 tasks gives the first task the j tokens most similar to its instruction
 #: out of 10·j, as in a lifelong run; planned for 1 task, all of them (as `t2s train`).
 VARIANTS = {
-    "softmax": ("T2S, softmax (the paper's Θ: j·softmax of the scores over their init std)", "t2s",
+    "softmax": ("T2S, softmax (the paper's Θ: j·softmax of the scores over √d_in)", "t2s",
                 {"normalisation": "softmax"}, 1),
     "l2_gelu": ("T2S, L2-norm + GeLU (Tokenformer's other Θ; keys std 0.1, the default)", "t2s",
                 {"normalisation": "l2_gelu"}, 1),
@@ -84,6 +84,7 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--seeds", default="0", help="Comma-separated seeds; the table gives mean ± SE over them.")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"Comma-separated, of {', '.join(VARIANTS)}.")
+    parser.add_argument("--out", default="policy_fit.md", help="File name under benchmarks/results/.")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     variants = args.variants.split(",")
@@ -97,14 +98,14 @@ def main() -> None:
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         "# Policy fit: greedy action MSE on training windows", "",
-        f"Data: {tasks[0].suite} tasks {', '.join(str(f.task_id) for f in tasks)} (each its own demos, fitted "
-        f"alone); laptop profile (MSE head), {args.epochs} epochs, lr {args.lr}, batch 64, seeds {args.seeds}; "
-        f"load average {load}.",
+        f"Data: {tasks[0].suite} task{'s' if len(tasks) > 1 else ''} {', '.join(str(f.task_id) for f in tasks)} "
+        f"(each its own demos, fitted alone); laptop profile (MSE head), {args.epochs} epochs, lr {args.lr}, "
+        f"batch 64, seeds {args.seeds}; load average {load}.",
         f"Command: `.venv/bin/python benchmarks/policy_fit.py --data {args.data} "
         f"--tasks {','.join(str(f.task_id) for f in tasks)} --epochs {args.epochs} --lr {args.lr} "
-        f"--seeds {args.seeds} --variants {args.variants}`", "",
-        "Cells: mean over seeds ± standard error; per task, the variant's mean MSE over the 7 action dims "
-        "(x, y, z and gripper alone in the detail table below).", "",
+        f"--seeds {args.seeds} --variants {args.variants} --out {args.out}`", "",
+        "Cells: mean over seeds ± standard error (one seed: its value); per task, the variant's mean MSE over "
+        "the 7 action dims (x, y, z and gripper alone in the detail table below).", "",
         "| variant | " + " | ".join(f"task {f.task_id} mean MSE" for f in tasks) + " | final loss | train s |",
         "|---|" + "---|" * (len(tasks) + 2),
         "| predicting the mean (action variance) | "
@@ -125,12 +126,14 @@ def main() -> None:
             detail.append(f"| {features.task_id} | {name} | {xyz} | {mean[6]:.3f} |")
         lines.append(f"| {name} | {' | '.join(cells)} | {np.mean(losses):.3f} | {np.median(seconds):.0f} |")
         print(lines[-1], flush=True)
-    write_results("policy_fit.md", lines + detail)
+    write_results(args.out, lines + detail)
 
 
 def mean_se(values: np.ndarray) -> str:
-    se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
-    return f"{values.mean():.4f} ± {se:.4f}"
+    """Mean ± standard error over seeds; one seed has no spread to show."""
+    if len(values) == 1:
+        return f"{values[0]:.4f}"
+    return f"{values.mean():.4f} ± {values.std(ddof=1) / np.sqrt(len(values)):.4f}"
 
 
 def write_results(name: str, lines: list[str]) -> None:

@@ -74,7 +74,7 @@ class PolicyConfig:
     the plain average.
     ``mu``, ``normalisation``, ``guidance``, ``key_std``: the Pattention pools'
     (``PattentionConfig``). ``key_std`` 0.1, not Tokenformer's 0.02: with 0.02 T2S fitted its
-    demos slower than the twin and succeeded less alone (benchmarks/results/policy_fit.md,
+    demos slower than the twin and succeeded less alone (benchmarks/results/policy_fit_key_std.md,
     docs/method.md §1).
     ``normalisation`` defaults to Tokenformer's L2-norm + GeLU, not the paper's softmax
     (``PattentionConfig``): both learn, but in closed loop the softmax policy succeeded in
