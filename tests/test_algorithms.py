@@ -24,7 +24,7 @@ from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.algorithms.m2distill import M2Distill
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RunResults
-from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path
+from t2s.lifelong.runner import LifelongRun, RunRequest, checkpoint_path, request_differences
 from t2s.lifelong.trainer import train_task
 from t2s.models.heads import GMMHead
 from t2s.seeding import stream_rng, stream_seed
@@ -101,6 +101,23 @@ def test_the_state_dict_round_trip_gives_the_same_policy_for_every_task(whole_ru
     again.load_state_dict(torch.load(tmp_path / "state.pt", weights_only=False))
     assert _same_state(again.state_dict(), run.algo.state_dict())
     assert [again.fingerprint(j) for j in range(len(TASKS))] == [run.algo.fingerprint(j) for j in range(len(TASKS))]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_a_run_is_asked_for_again_only_by_the_settings_its_policy_reads(whole_runs, algo: str):
+    """What a sweep checks before it reuses a stored run: T2S's pool settings make another
+    T2S run, but no other algorithm's policy reads them."""
+    run = whole_runs[algo]
+    r = run.results
+
+    def request(config) -> RunRequest:
+        return RunRequest(r.suite, r.algo, r.task_ids, Path(r.data), run.out, config, dict(r.algo_options))
+
+    assert request_differences(request(run.config), r) == []
+    pools = run.config.with_overrides(policy={"key_std": 0.5, "mu": 0.25})
+    expected = ["policy.mu: 0.25 → 0.9", "policy.key_std: 0.5 → 0.1"] if algo == "t2s" else []
+    assert request_differences(request(pools), r) == expected
+    assert request_differences(request(run.config.with_overrides(train={"epochs": 9})), r)[0].startswith("train.epochs")
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))

@@ -114,6 +114,8 @@ class HierarchicalPolicy(nn.Module):
     """LOTUS's skills and meta-controller (module docstring). ``trained_skills``: the ones
     the current stage may change (LOTUS trains only the skills the new task's segments use)."""
 
+    unread = LinearPolicy.unread  # its skills are twins: no token pool
+
     def __init__(self, config: PolicyConfig, horizon: int = 30, meta_every: int = 5, seed: int = 0) -> None:
         super().__init__()
         self.config, self.horizon, self.meta_every, self.seed = config, horizon, meta_every, seed
