@@ -139,6 +139,31 @@ def test_runs_with_other_algorithm_options_are_other_rows_never_averaged(tmp_pat
     assert [r["algo_options"] for r in records] == [{}, {"mu": 0.5}]
 
 
+def test_runs_of_one_method_that_differ_in_a_setting_are_refused_not_averaged_as_seeds(tmp_path: Path):
+    from t2s.lifelong.config import profile
+
+    def stored(policy: dict) -> dict:
+        config = profile("smoke").with_overrides(policy=policy).to_dict()
+        del config["policy"]["key_std"]  # as runs from before the setting existed
+        return config
+
+    def run(name: str, algo: str, seed: int, config: dict) -> Path:
+        path = _run(tmp_path, name, algo, seed, [[0.8], [0.8, 0.9]])
+        results = RunResults.load(path)
+        results.config = config
+        results.save(path)
+        return path
+
+    old = stored({})
+    new = profile("smoke").to_dict()
+    # The twin reads no pool setting: an old and a new SEQUENTIAL run are two seeds of one setting.
+    assert "(n=2)" in write_report([run("seq_old", "sequential", 0, old), run("seq_new", "sequential", 1, new)],
+                                   tmp_path / "seq").read_text()
+    # Two T2S runs whose keys were drawn differently are not.
+    with pytest.raises(T2SError, match=r"t2s_new .* differ in policy.key_std: 0.02 → 0.1.*report them separately"):
+        write_report([run("t2s_old", "t2s", 0, old), run("t2s_new", "t2s", 1, new)], tmp_path / "t2s")
+
+
 def test_the_papers_numbers_follow_each_algorithms_rows_and_a_ledger_says_where_time_went(tmp_path: Path):
     import json
 
@@ -164,11 +189,15 @@ def test_ablations_compare_runs_that_differ_in_one_setting_with_a_table_and_a_fi
     usual = {"mu": 0.9, "guidance": "language"}
     runs = [_run(tmp_path, "s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True, policy=usual),
             _run(tmp_path, "s1", "t2s", 1, [[0.6], [0.6, 0.7]], tokens=True, policy=usual),
-            _run(tmp_path, "mu", "t2s", 0, [[0.4], [0.4, 0.5]], tokens=True, policy={**usual, "mu": 0.5}),
-            _run(tmp_path, "naive", "t2s", 0, [[0.2], [0.2, 0.3]], tokens=True, policy={**usual, "guidance": "naive"}),
+            # as a sweep's --grid makes them: the option, and the setting it puts in the config
+            _run(tmp_path, "mu", "t2s", 0, [[0.4], [0.4, 0.5]], tokens=True, policy={**usual, "mu": 0.5},
+                 options={"mu": 0.5}),
+            _run(tmp_path, "naive", "t2s", 0, [[0.2], [0.2, 0.3]], tokens=True, policy={**usual, "guidance": "naive"},
+                 options={"naive_tokens": True}),
             _run(tmp_path, "order", "t2s", 0, [[1.0], [1.0, 1.0]], tokens=True, policy=usual, task_ids=(3, 8)),
             # μ 0.5 with naive tokens differs in two settings: in no ablation
-            _run(tmp_path, "both", "t2s", 0, [[0.0], [0.0, 0.0]], tokens=True, policy={"mu": 0.5, "guidance": "naive"}),
+            _run(tmp_path, "both", "t2s", 0, [[0.0], [0.0, 0.0]], tokens=True, policy={"mu": 0.5, "guidance": "naive"},
+                 options={"mu": 0.5, "naive_tokens": True}),
             _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])]
     text = write_report(runs, tmp_path / "report").read_text()
     section = text.split("## Ablations (T2S)")[1].split("## Time ledger")[0]

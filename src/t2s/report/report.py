@@ -9,6 +9,8 @@ from pathlib import Path
 
 from t2s import T2SError
 from t2s.files import write_text
+from t2s.lifelong.algorithms import algorithm_class
+from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RunResults
 from t2s.report import plots
@@ -161,6 +163,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     unfinished = [str(d) for d, r in zip(run_dirs, runs) if r.finished_tasks < len(r.task_ids)]
     if unfinished:
         raise T2SError(f"unfinished run(s): {', '.join(unfinished)}; finish them with `t2s run --resume RUN`")
+    _check_averaged_runs_agree(run_dirs, runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     lifelong = [r for r in runs if not is_single_task(r)]
@@ -217,6 +220,57 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")
     return path
+
+
+def _check_averaged_runs_agree(run_dirs: list[Path], runs: list[RunResults]) -> None:
+    """Refuse to average runs as seeds of one method when they differ in another setting.
+
+    The tables average every run of a suite, method (with its options), profile and kind
+    (lifelong or one task) as seeds; a run with another setting in effect — a ``--set``, or
+    an older run from before a default changed — would be averaged in unseen.
+    """
+    groups: dict[tuple, list[int]] = defaultdict(list)
+    for i, run in enumerate(runs):
+        kind = ("one task", run.task_ids[0]) if is_single_task(run) else ("lifelong",)
+        groups[(run.suite, run.label, run.config.get("profile"), kind)].append(i)
+    for members in groups.values():
+        first = members[0]
+        for i in members[1:]:
+            apart = _settings_apart(runs[first], runs[i])
+            if apart:
+                raise T2SError(
+                    f"{run_dirs[first]} and {run_dirs[i]} are runs of {runs[i].label} on {runs[i].suite} that differ "
+                    f"in {'; '.join(apart)}: a report averages such runs as seeds of one setting; report them "
+                    "separately (one `t2s report` each)"
+                )
+
+
+def _settings_apart(a: RunResults, b: RunResults) -> list[str]:
+    """``setting: a's → b's`` for each setting in effect that differs, seeds aside."""
+    seeds = ("seed", "policy.seed")
+    try:
+        config_a, config_b = RunConfig.from_dict(a.config), RunConfig.from_dict(b.config)
+    except T2SError:  # stored by a version this one cannot resolve: compare them as stored
+        flat_a, flat_b = _flat(a.config), _flat(b.config)
+        return [f"{k}: {flat_a.get(k)!r} → {flat_b.get(k)!r}" for k in sorted(flat_a.keys() | flat_b.keys())
+                if k not in seeds and flat_a.get(k) != flat_b.get(k)]
+    return [d for d in config_a.differences(config_b, _unread(a, config_a)) if d.split(":")[0] not in seeds]
+
+
+def _flat(config: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for key, value in config.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return out
+
+
+def _unread(run: RunResults, config: RunConfig) -> tuple[str, ...]:
+    """The policy settings the run's algorithm never reads (``Policy.unread``); none if it cannot be built here."""
+    try:
+        algo = algorithm_class(run.algo)(config, len(run.task_ids), **run.algo_options)
+    except T2SError:  # a user's algorithm not importable here: compare every setting
+        return ()
+    return tuple(getattr(algo.policy, "unread", ()))
 
 
 def _single_task_runs_md(run_dirs: list[Path], runs: list[RunResults]) -> list[str]:
