@@ -369,8 +369,7 @@ def request_differences(req: RunRequest, results: RunResults) -> list[str]:
         ("suite", req.suite, results.suite), ("algo", req.algo, results.algo),
         ("tasks", list(req.task_ids), results.task_ids), ("algo options", dict(req.algo_options), results.algo_options),
     ) if mine != theirs]
-    # A user's algorithm may bring a policy of its own: without ``unread`` every setting counts.
-    return changed + algo.config.differences(stored, unread=getattr(algo.policy, "unread", ()))
+    return changed + algo.config.differences(stored, unread=algo.unread)
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:

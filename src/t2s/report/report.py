@@ -265,12 +265,11 @@ def _flat(config: dict, prefix: str = "") -> dict[str, object]:
 
 
 def _unread(run: RunResults, config: RunConfig) -> tuple[str, ...]:
-    """The policy settings the run's algorithm never reads (``Policy.unread``); none if it cannot be built here."""
+    """The policy settings the run's algorithm never reads (``Algorithm.unread``); none if it cannot be built here."""
     try:
-        algo = algorithm_class(run.algo)(config, len(run.task_ids), **run.algo_options)
+        return algorithm_class(run.algo)(config, len(run.task_ids), **run.algo_options).unread
     except T2SError:  # a user's algorithm not importable here: compare every setting
         return ()
-    return tuple(getattr(algo.policy, "unread", ()))
 
 
 def _single_task_runs_md(run_dirs: list[Path], runs: list[RunResults]) -> list[str]:

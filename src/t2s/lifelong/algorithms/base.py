@@ -110,6 +110,13 @@ class Algorithm(abc.ABC):
         self.policy: Policy = self.make_policy()
         self.features: dict[int, TaskFeatures] = {}  # task position -> its cached features (the run's)
 
+    @property
+    def unread(self) -> tuple[str, ...]:
+        """The policy settings this algorithm's policy never reads (``Policy.unread``), so
+        runs that differ only there are the same run. A user's own policy class without the
+        attribute: none, every setting counts."""
+        return tuple(getattr(self.policy, "unread", ()))
+
     def configure(self, config: RunConfig) -> RunConfig:
         """The run's config with this algorithm's options applied where they set a config
         field (T2S's ``mu``), so the stored config is the one the run used."""
