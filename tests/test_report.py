@@ -200,6 +200,9 @@ def test_ablations_compare_runs_that_differ_in_one_setting_with_a_table_and_a_fi
                  options={"mu": 0.5, "naive_tokens": True}),
             _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])]
     text = write_report(runs, tmp_path / "report").read_text()
+    final = text.split("### Diagonal `final`")[1].split("###")[0]
+    # Table I keeps the ablations apart: the other order is not a second seed of the usual one.
+    assert "| t2s | 75.0 ± 10.0 (n=2) |" in final and "| t2s · order 3,8 | 100.0 |" in final
     section = text.split("## Ablations (T2S)")[1].split("## Time ledger")[0]
     mu = section.split("### libero_goal: mu")[1].split("###")[0]
     # final FWT: the usual runs 85 and 65 -> 75 ± 10; μ 0.5: 45 (the run with two changes left out)

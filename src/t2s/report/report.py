@@ -19,7 +19,7 @@ from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
 from t2s.report.single_task import eval_states, is_single_task, single_task_md
-from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, run_record, trainable_tokens
+from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, row_labels, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
 
@@ -45,8 +45,8 @@ def table_one(runs: list[RunResults], diag: str) -> str:
     groups: dict[tuple[str, str], list[tuple]] = defaultdict(list)
     base: dict[str, str] = {}  # row label -> the algorithm it runs
     profiles = {run.config.get("profile") for run in runs}
-    for run in runs:  # runs of other options or profiles are other rows, never averaged together
-        row = run.label + (f" · {run.config.get('profile')}" if len(profiles) > 1 else "")
+    for run, label in zip(runs, row_labels(runs)):  # other options, orders or profiles: other rows
+        row = label + (f" · {run.config.get('profile')}" if len(profiles) > 1 else "")
         groups[(row, run.suite)].append(_row_metrics(run, diag))
         base[row] = run.algo
     suites = sorted({s for _, s in groups}, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else 9, s))

@@ -18,21 +18,23 @@ from itertools import combinations
 
 from t2s.lifelong.results import RunResults
 from t2s.report.paper import TABLE_I
-from t2s.report.summary import metrics_by_diag
+from t2s.report.summary import metrics_by_diag, row_labels
 
 FORGET_LESS = ("er", "packnet", "m2distill", "lotus", "t2s")
 INTRO = ("What a reader checks first, per suite, under the `final` reading (means over a row's seeds; rows with "
-         "options left out): replay, distillation, packing and T2S forget less than SEQUENTIAL; Multitask is the "
-         "upper bound on mean final success; every pair of methods the paper separates (means further apart than "
-         "their two standard errors) is in the paper's order. A ✗ is a contradiction to look into, with its numbers.")
+         "options or another task order left out): replay, distillation, packing and T2S forget less than "
+         "SEQUENTIAL; Multitask is the upper bound on mean final success; every pair of methods the paper "
+         "separates (means further apart than their two standard errors) is in the paper's order. A ✗ is a "
+         "contradiction to look into, with its numbers.")
 METRICS = (("fwt", "FWT", 1), ("nbt", "NBT", -1), ("auc", "AUC", 1))  # key, name, +1: higher is better
 
 
 def _means(runs: list[RunResults]) -> dict[str, dict[str, dict[str, float]]]:
-    """suite -> algorithm (option-free runs only) -> metric -> mean % (and ``final``: mean final success)."""
+    """suite -> algorithm (runs without options, in the usual order) -> metric -> mean % (and ``final``:
+    mean final success)."""
     values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for run in runs:
-        if run.algo_options:  # a row with options is an ablation, not the method as the paper runs it
+    for run, label in zip(runs, row_labels(runs)):
+        if label != run.algo:  # options or another task order: an ablation, not the method as the paper runs it
             continue
         row = values[(run.suite, run.algo)]
         row["final"].append(100 * run.final_success())

@@ -9,6 +9,7 @@ diagonal reading, and for T2S the trainable share of its tokens.
 from __future__ import annotations
 
 import math
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,22 @@ DIAG_MEANINGS = {
 }
 #: The T2S paper's claim, for the report to set beside ours.
 PAPER_TRAINABLE_TOKENS = 0.08
+
+
+def row_labels(runs: list[RunResults]) -> list[str]:
+    """Each run's row in the tables: its label and, where runs of that label on its suite learnt
+    the tasks in more than one order, its order unless it is the usual one (the most common,
+    ascending on a tie), so an order ablation is not averaged in as another seed."""
+    orders: dict[tuple[str, str], Counter] = defaultdict(Counter)
+    for run in runs:
+        orders[(run.suite, run.label)][tuple(run.task_ids)] += 1
+    labels = []
+    for run in runs:
+        counts = orders[(run.suite, run.label)]
+        usual = max(counts, key=lambda order: (counts[order], list(order) == sorted(order)))
+        shuffled = tuple(run.task_ids) != usual
+        labels.append(f"{run.label} · order {','.join(map(str, run.task_ids))}" if shuffled else run.label)
+    return labels
 
 
 def mean_se(values: list[float]) -> tuple[float, float]:
