@@ -137,8 +137,11 @@ class PolicyConfig:
         give the same run: without the GMM head, its own (``GMM_ONLY``) are left out; so is
         ``key_std`` under softmax (unit keys by its form) and what the policy class does not
         read (``unread``: ``Policy.unread``, the twin's ``POOL_ONLY``)."""
-        skip = {*unread, *(() if self.head == "gmm" else GMM_ONLY), *(() if self.normalisation == "l2_gelu"
-                                                                      else ("key_std",))}
+        skip = set(unread)
+        if self.head != "gmm":
+            skip.update(GMM_ONLY)
+        if self.normalisation != "l2_gelu":
+            skip.add("key_std")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
     def view_shape(self) -> tuple[int, ...]:
