@@ -4,7 +4,7 @@ Trains each variant for --epochs on the cached features of one task (laptop prof
 batch 64, AdamW at --lr) and reports the per-dimension MSE of the greedy action chunks on
 512 training windows, against the actions' own variance (what predicting the mean gives).
 This separates "cannot learn" from "learns but fails in closed loop". Closed-loop success
-is measured with `t2s train` + `t2s eval`. Writes benchmarks/results/policy_fit.md.
+is measured with `t2s train` + `t2s eval`. Writes benchmarks/results/policy_fit.md (or --out).
 
 Each variant is fitted once per --seeds value (the initial weights and the batch order);
 the table gives the mean over seeds ± its standard error, so a difference between two

@@ -47,6 +47,7 @@ Guidance = Literal["language", "task_id", "naive"]
 # about lr whatever a parameter's size, are 50× larger relative to such keys;
 # benchmarks/results/theta.md). l2_gelu's keys are ``PattentionConfig.key_std``.
 SOFTMAX_KEY_STD = 1.0
+L2_GELU_KEY_STD = 0.1  # the default key_std (PolicyConfig says why)
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ class PattentionConfig:
     model_dim: int | None = field(default=None, metadata=INIT_ONLY)
     embed_dim: int = 384
     eps: float = 1e-6
-    key_std: float = field(default=0.1, metadata=INIT_ONLY)  # as PolicyConfig's (measured there): one default
+    key_std: float = field(default=L2_GELU_KEY_STD, metadata=INIT_ONLY)
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:

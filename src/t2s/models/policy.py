@@ -109,7 +109,7 @@ class PolicyConfig:
     mu: float = 0.9
     normalisation: Normalisation = "l2_gelu"
     guidance: Guidance = "language"
-    key_std: float = field(default=0.1, metadata={**INIT_ONLY, **absent(0.02)})  # older versions: Tokenformer's
+    key_std: float = field(default=pools.L2_GELU_KEY_STD, metadata={**INIT_ONLY, **absent(0.02)})  # older: 0.02
     seed: int = field(default=0, metadata=INIT_ONLY)
 
     def __post_init__(self) -> None:

@@ -225,14 +225,14 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
 def _check_averaged_runs_agree(run_dirs: list[Path], runs: list[RunResults]) -> None:
     """Refuse to average runs as seeds of one method when they differ in another setting.
 
-    The tables average every run of a suite, method (with its options), profile and kind
-    (lifelong or one task) as seeds; a run with another setting in effect — a ``--set``, or
+    The tables average every run of a suite, row (method, options, task order), profile and
+    kind (lifelong or one task) as seeds; a run with another setting in effect — a ``--set``, or
     an older run from before a default changed — would be averaged in unseen.
     """
     groups: dict[tuple, list[int]] = defaultdict(list)
-    for i, run in enumerate(runs):
+    for i, (run, label) in enumerate(zip(runs, row_labels(runs))):
         kind = ("one task", run.task_ids[0]) if is_single_task(run) else ("lifelong",)
-        groups[(run.suite, run.label, run.config.get("profile"), kind)].append(i)
+        groups[(run.suite, label, run.config.get("profile"), kind)].append(i)
     for members in groups.values():
         first = members[0]
         for i in members[1:]:
