@@ -270,3 +270,45 @@ def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_
     assert "| mean over tasks | 70.0 | 80.0 | 85.0 | 85.0 | 0.0 |" in text
     assert len(_run_sections(text)) == 1  # the lifelong run's; each one-task run is one line
     assert f"- `{singles[1]}`: t2s on libero_goal task 3, seed 1, 60 % of 20 episodes" in text
+
+
+def test_a_report_keeps_its_runs_so_it_can_be_rewritten_and_extended_without_them(tmp_path: Path):
+    import shutil
+
+    from conftest import run_cli
+
+    t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
+    seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
+    first = write_report([t2s, seq], tmp_path / "report").read_text()
+    kept = sorted(p.name for p in (tmp_path / "report" / "runs").iterdir())
+    assert kept == ["01_libero_goal_t2s_seed0", "02_libero_goal_sequential_seed0"]
+    assert (tmp_path / "report/runs" / kept[0] / "results.json").read_bytes() == (t2s / "results.json").read_bytes()
+    shutil.rmtree(t2s)
+    shutil.rmtree(seq)
+    # rewritten in place from its own copies: the same tables
+    done = run_cli("report", str(tmp_path / "report"))
+    assert done.returncode == 0, done.stderr
+    assert _tables(first) == _tables((tmp_path / "report" / "report.md").read_text())
+    # extended: its runs beside a new one, in a new report; the new run is the third seed-0 row
+    er = _run(tmp_path, "er", "er", 0, [[0.9], [0.7, 0.9]])
+    done = run_cli("report", str(tmp_path / "report"), str(er), "--out", str(tmp_path / "more"))
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "more" / "report.md").read_text()
+    assert "| t2s | 85.0 |" in text and "| sequential | 90.0 |" in text and "| er | 90.0 |" in text
+    assert len(list((tmp_path / "more" / "runs").iterdir())) == 3
+
+
+def test_a_report_never_drops_a_run_it_keeps_nor_counts_one_run_twice(tmp_path: Path):
+    t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
+    seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
+    write_report([t2s, seq], tmp_path / "report")
+    with pytest.raises(T2SError, match="keeps run.* this report leaves out: 02_libero_goal_sequential_seed0"):
+        write_report([t2s], tmp_path / "report")
+    assert (tmp_path / "report/runs/02_libero_goal_sequential_seed0/results.json").is_file()
+    with pytest.raises(T2SError, match="are the same run"):
+        write_report([t2s, tmp_path / "report/runs/01_libero_goal_t2s_seed0"], tmp_path / "other")
+
+
+def _tables(text: str) -> list[str]:
+    """The report's table rows, less the lines naming where each run was read from."""
+    return [line for line in text.splitlines() if line.startswith("|") and "`" not in line]

@@ -3,9 +3,10 @@
 ``write_report(runs, out)`` writes ``report.md`` (FWT / NBT / AUC per suite and algorithm,
 mean ± standard error over runs that share both) and PNGs: each run's success matrix,
 the current task's learning curves, and for T2S the shared / specific tokens per task and
-layer and the trainable fraction of the active tokens.
+layer and the trainable fraction of the active tokens. It keeps a copy of each run it read
+(``stored_runs(report_dir)``), so a report can be rewritten or extended without the runs.
 """
 
-from t2s.report.report import write_report
+from t2s.report.report import stored_runs, write_report
 
-__all__ = ["write_report"]
+__all__ = ["stored_runs", "write_report"]

@@ -1,8 +1,14 @@
 """``report.md``: Table I of the paper from stored runs, each run's matrix and plots; one-task
-runs (single-task success) in a table of their own (``t2s.report.single_task``)."""
+runs (single-task success) in a table of their own (``t2s.report.single_task``).
+
+A report keeps a copy of every run it reads (``REPORT/runs/NN_…/results.json``), so it can be
+written again with newer code, or its runs reported beside new ones, after the run
+directories themselves are gone (``t2s report REPORT [RUN…]``).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -12,7 +18,7 @@ from t2s.files import write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
-from t2s.lifelong.results import RunResults
+from t2s.lifelong.results import RESULTS_FILE, RunResults
 from t2s.report import plots
 from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
@@ -22,6 +28,7 @@ from t2s.report.single_task import eval_states, is_single_task, single_task_md
 from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, row_labels, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
+RUNS_DIR = "runs"  # REPORT/runs/<name>/results.json: the report's copy of each run it read
 
 
 def _mean_se(values: list[float | None]) -> str:
@@ -163,6 +170,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     unfinished = [str(d) for d, r in zip(run_dirs, runs) if r.finished_tasks < len(r.task_ids)]
     if unfinished:
         raise T2SError(f"unfinished run(s): {', '.join(unfinished)}; finish them with `t2s run --resume RUN`")
+    _check_no_run_twice(run_dirs)
     _check_averaged_runs_agree(run_dirs, runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -180,10 +188,10 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     parts += sanity_md(lifelong)
     parts += single_task_md(runs)
     parts += _single_task_runs_md(run_dirs, runs)
-    for i, (run_dir, run) in enumerate(zip(run_dirs, runs)):
+    names = [_run_name(i, run) for i, run in enumerate(runs)]
+    for name, run_dir, run in zip(names, run_dirs, runs):
         if is_single_task(run):
             continue
-        name = f"{i + 1:02d}_{run.suite}_{run.algo}_seed{run.seed}"
         figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
                    plots.learning_curves(run, out / f"{name}_curves.png")]
         tokens = plots.token_usage(run, out / f"{name}_tokens.png")
@@ -214,12 +222,65 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                       f"config `{policy}`.", "", *table, ""]
     parts += ablations_md(lifelong, out)
     parts += _ledger_md(run_dirs, runs)
+    _store_runs(run_dirs, names, out / RUNS_DIR)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
-    records = [run_record(d, r) for d, r in zip(run_dirs, runs)]
+    records = [{**run_record(d, r), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
+               for name, d, r in zip(names, run_dirs, runs)]
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")
     return path
+
+
+def stored_runs(report_dir: Path) -> list[Path] | None:
+    """The runs a report directory keeps, in its order; None if ``report_dir`` is not a report."""
+    runs = Path(report_dir) / RUNS_DIR
+    if not ((Path(report_dir) / "report.json").is_file() and runs.is_dir()):
+        return None
+    return sorted(d for d in runs.iterdir() if (d / RESULTS_FILE).is_file())
+
+
+def _run_name(index: int, run: RunResults) -> str:
+    task = f"_task{run.task_ids[0]}" if is_single_task(run) else ""
+    return f"{index + 1:02d}_{run.suite}_{run.algo}{task}_seed{run.seed}"
+
+
+def _store_runs(run_dirs: list[Path], names: list[str], store: Path) -> None:
+    """Copy each run's results.json into the report, byte for byte.
+
+    A stored run the new report does not include is refused rather than replaced: it may be
+    the only copy left of a run whose directory is gone.
+    """
+    texts = [_results_file(d).read_text(encoding="utf-8") for d in run_dirs]
+    kept = set(texts)
+    old = stored_runs(store.parent) or []
+    dropped = [d for d in old if (d / RESULTS_FILE).read_text(encoding="utf-8") not in kept]
+    if dropped:
+        raise T2SError(
+            f"{store.parent} already keeps run(s) this report leaves out: {', '.join(d.name for d in dropped)} "
+            f"(maybe their only copy); add {store.parent} to the runs to report them again, or choose another --out"
+        )
+    for name, text in zip(names, texts):
+        write_text(store / name / RESULTS_FILE, text)
+    for stale in (d for d in old if d.name not in names):
+        (stale / RESULTS_FILE).unlink()
+        with contextlib.suppress(OSError):  # left as it is if someone put other files there
+            stale.rmdir()
+
+
+def _results_file(run_dir: Path) -> Path:
+    run_dir = Path(run_dir)
+    return run_dir / RESULTS_FILE if run_dir.is_dir() else run_dir
+
+
+def _check_no_run_twice(run_dirs: list[Path]) -> None:
+    """One run given twice (its directory and a report's copy of it) would count as two seeds."""
+    first_seen: dict[str, Path] = {}
+    for run_dir in run_dirs:
+        text = _results_file(run_dir).read_text(encoding="utf-8")
+        if text in first_seen:
+            raise T2SError(f"{first_seen[text]} and {run_dir} are the same run (identical results.json): give it once")
+        first_seen[text] = run_dir
 
 
 def _check_averaged_runs_agree(run_dirs: list[Path], runs: list[RunResults]) -> None:
