@@ -54,6 +54,18 @@ def test_env_without_cameras_steps_and_reports_proprio(suite):
         assert not env.success()
 
 
+def test_episodes_end_when_t2s_says_not_at_robosuites_horizon():
+    """An episode capped above robosuite's 1000-step horizon (eval.max_steps=1200) must run on."""
+    with make_env("libero_goal", 5, cameras=False, render_profile="upstream") as env:
+        env.reset(seed=0)
+        env.raw.horizon = 3  # robosuite's own limit, shrunk so the test steps past it quickly
+        for _ in range(6):
+            obs, _, done, _ = env.step(np.zeros(7))
+        assert np.isfinite(obs["robot0_eef_pos"]).all()
+        env.reset(seed=0)  # the next episode starts afresh
+        env.step(np.zeros(7))
+
+
 @pytest.fixture(scope="module")
 def camera_env():
     env = make_env("libero_object", 0, cameras=True, image_size=64, render_profile="upstream")

@@ -97,6 +97,11 @@ class LiberoEnv:
         np.random.seed(seed)
         with contextlib.redirect_stdout(io.StringIO()):
             self._wrapper = ControlEnv(**self.control_kwargs)
+        # t2s ends its episodes itself (success, or its own step cap: eval.max_steps, the
+        # experts'). robosuite's horizon of 1000 steps would otherwise end a longer episode
+        # under it with an exception instead of a timeout. Set on the live env, not in
+        # control_kwargs, so the demo files' env_args stay LIBERO's.
+        self._wrapper.env.ignore_done = True
         apply_render_profile(self._wrapper.env, config.render_profile)
         # robosuite shows its site markers (e.g. the green grip site) until the first
         # reset; hide them now so a set_state right after creation renders like any other.
