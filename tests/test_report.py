@@ -307,6 +307,14 @@ def test_a_report_never_drops_a_run_it_keeps_nor_counts_one_run_twice(tmp_path: 
     assert (tmp_path / "report/runs/02_libero_goal_sequential_seed0/results.json").is_file()
     with pytest.raises(T2SError, match="are the same run"):
         write_report([t2s, tmp_path / "report/runs/01_libero_goal_t2s_seed0"], tmp_path / "other")
+    # the same run saved again (a resume records itself): still the same run, and it replaces its copy
+    resumed = RunResults.load(t2s)
+    resumed.provenance["resumed"] = [{"at_task": 2, "git_commit": "def"}]
+    resumed.save(t2s)
+    with pytest.raises(T2SError, match="are the same run"):
+        write_report([t2s, tmp_path / "report/runs/01_libero_goal_t2s_seed0"], tmp_path / "other")
+    write_report([t2s, seq], tmp_path / "report")
+    assert RunResults.load(tmp_path / "report/runs/01_libero_goal_t2s_seed0").provenance["resumed"]
 
 
 def _tables(text: str) -> list[str]:

@@ -79,6 +79,14 @@ class RunResults:
         options = ", ".join(f"{k}={v}" for k, v in sorted(self.algo_options.items()))
         return f"{self.algo} ({options})" if options else self.algo
 
+    def identity(self) -> str:
+        """What tells this run from any other, however often it is saved again: who it is and
+        its first evaluation (a resume appends to ``evaluations`` and to ``provenance`` and may
+        add config fields, never rewrites an evaluation)."""
+        first = asdict(self.evaluations[0]) if self.evaluations else None
+        return json.dumps([self.suite, self.algo, self.algo_options, self.seed, self.task_ids, self.data, first],
+                          sort_keys=True)
+
     # -- reading the matrix ------------------------------------------------------------
     def matrix(self) -> list[list[float | None]]:
         """r[i][j] after finishing task i (rows of finished tasks only)."""

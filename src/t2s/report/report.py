@@ -170,7 +170,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     unfinished = [str(d) for d, r in zip(run_dirs, runs) if r.finished_tasks < len(r.task_ids)]
     if unfinished:
         raise T2SError(f"unfinished run(s): {', '.join(unfinished)}; finish them with `t2s run --resume RUN`")
-    _check_no_run_twice(run_dirs)
+    _check_no_run_twice(run_dirs, runs)
     _check_averaged_runs_agree(run_dirs, runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -222,7 +222,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                       f"config `{policy}`.", "", *table, ""]
     parts += ablations_md(lifelong, out)
     parts += _ledger_md(run_dirs, runs)
-    _store_runs(run_dirs, names, out / RUNS_DIR)
+    _store_runs(run_dirs, runs, names, out / RUNS_DIR)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
     records = [{**run_record(d, r), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
@@ -245,16 +245,17 @@ def _run_name(index: int, run: RunResults) -> str:
     return f"{index + 1:02d}_{run.suite}_{run.algo}{task}_seed{run.seed}"
 
 
-def _store_runs(run_dirs: list[Path], names: list[str], store: Path) -> None:
+def _store_runs(run_dirs: list[Path], runs: list[RunResults], names: list[str], store: Path) -> None:
     """Copy each run's results.json into the report, byte for byte.
 
-    A stored run the new report does not include is refused rather than replaced: it may be
+    A kept run is replaced by the run it is a copy of (the same ``identity``, perhaps saved
+    again since); one the new report does not include is refused, not dropped: it may be
     the only copy left of a run whose directory is gone.
     """
     texts = [_results_file(d).read_text(encoding="utf-8") for d in run_dirs]
-    kept = set(texts)
+    included = {run.identity() for run in runs}
     old = stored_runs(store.parent) or []
-    dropped = [d for d in old if (d / RESULTS_FILE).read_text(encoding="utf-8") not in kept]
+    dropped = [d for d in old if RunResults.load(d).identity() not in included]
     if dropped:
         raise T2SError(
             f"{store.parent} already keeps run(s) this report leaves out: {', '.join(d.name for d in dropped)} "
@@ -273,14 +274,15 @@ def _results_file(run_dir: Path) -> Path:
     return run_dir / RESULTS_FILE if run_dir.is_dir() else run_dir
 
 
-def _check_no_run_twice(run_dirs: list[Path]) -> None:
+def _check_no_run_twice(run_dirs: list[Path], runs: list[RunResults]) -> None:
     """One run given twice (its directory and a report's copy of it) would count as two seeds."""
     first_seen: dict[str, Path] = {}
-    for run_dir in run_dirs:
-        text = _results_file(run_dir).read_text(encoding="utf-8")
-        if text in first_seen:
-            raise T2SError(f"{first_seen[text]} and {run_dir} are the same run (identical results.json): give it once")
-        first_seen[text] = run_dir
+    for run_dir, run in zip(run_dirs, runs):
+        key = run.identity()
+        if key in first_seen:
+            raise T2SError(f"{first_seen[key]} and {run_dir} are the same run (or copies of it, saved at other "
+                           "times): give it once")
+        first_seen[key] = run_dir
 
 
 def _check_averaged_runs_agree(run_dirs: list[Path], runs: list[RunResults]) -> None:
