@@ -301,9 +301,10 @@ def test_a_report_keeps_its_runs_so_it_can_be_rewritten_and_extended_without_the
 def test_a_report_never_drops_a_run_it_keeps_nor_counts_one_run_twice(tmp_path: Path):
     t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
     seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
-    write_report([t2s, seq], tmp_path / "report")
+    before = write_report([t2s, seq], tmp_path / "report").read_text()
     with pytest.raises(T2SError, match="keeps run.* this report leaves out: 02_libero_goal_sequential_seed0"):
         write_report([t2s], tmp_path / "report")
+    assert (tmp_path / "report" / "report.md").read_text() == before  # refused before writing anything
     assert (tmp_path / "report/runs/02_libero_goal_sequential_seed0/results.json").is_file()
     with pytest.raises(T2SError, match="are the same run"):
         write_report([t2s, tmp_path / "report/runs/01_libero_goal_t2s_seed0"], tmp_path / "other")

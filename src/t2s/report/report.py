@@ -173,6 +173,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     _check_no_run_twice(run_dirs, runs)
     _check_averaged_runs_agree(run_dirs, runs)
     out = Path(out)
+    _check_kept_runs_included(runs, out)
     out.mkdir(parents=True, exist_ok=True)
     lifelong = [r for r in runs if not is_single_task(r)]
     parts = [
@@ -222,7 +223,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                       f"config `{policy}`.", "", *table, ""]
     parts += ablations_md(lifelong, out)
     parts += _ledger_md(run_dirs, runs)
-    _store_runs(run_dirs, runs, names, out / RUNS_DIR)
+    _store_runs(run_dirs, names, out)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
     records = [{**run_record(d, r), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
@@ -237,7 +238,8 @@ def stored_runs(report_dir: Path) -> list[Path] | None:
     runs = Path(report_dir) / RUNS_DIR
     if not ((Path(report_dir) / "report.json").is_file() and runs.is_dir()):
         return None
-    return sorted(d for d in runs.iterdir() if (d / RESULTS_FILE).is_file())
+    kept = [d for d in runs.iterdir() if (d / RESULTS_FILE).is_file()]
+    return sorted(kept, key=lambda d: (int(d.name.split("_")[0]) if d.name.split("_")[0].isdigit() else 0, d.name))
 
 
 def _run_name(index: int, run: RunResults) -> str:
@@ -245,24 +247,25 @@ def _run_name(index: int, run: RunResults) -> str:
     return f"{index + 1:02d}_{run.suite}_{run.algo}{task}_seed{run.seed}"
 
 
-def _store_runs(run_dirs: list[Path], runs: list[RunResults], names: list[str], store: Path) -> None:
-    """Copy each run's results.json into the report, byte for byte.
-
-    A kept run is replaced by the run it is a copy of (the same ``identity``, perhaps saved
-    again since); one the new report does not include is refused, not dropped: it may be
-    the only copy left of a run whose directory is gone.
-    """
-    texts = [_results_file(d).read_text(encoding="utf-8") for d in run_dirs]
+def _check_kept_runs_included(runs: list[RunResults], out: Path) -> None:
+    """Refuse, before anything is written, to drop a run ``out`` keeps that this report leaves out:
+    it may be the only copy left of a run whose directory is gone. A kept run is included when
+    one of ``runs`` has its ``identity`` (the same run, perhaps saved again since)."""
     included = {run.identity() for run in runs}
-    old = stored_runs(store.parent) or []
-    dropped = [d for d in old if RunResults.load(d).identity() not in included]
+    dropped = [d for d in stored_runs(out) or [] if RunResults.load(d).identity() not in included]
     if dropped:
         raise T2SError(
-            f"{store.parent} already keeps run(s) this report leaves out: {', '.join(d.name for d in dropped)} "
-            f"(maybe their only copy); add {store.parent} to the runs to report them again, or choose another --out"
+            f"{out} already keeps run(s) this report leaves out: {', '.join(d.name for d in dropped)} "
+            f"(maybe their only copy); add {out} to the runs to report them again, or choose another --out"
         )
-    for name, text in zip(names, texts):
-        write_text(store / name / RESULTS_FILE, text)
+
+
+def _store_runs(run_dirs: list[Path], names: list[str], out: Path) -> None:
+    """Copy each run's results.json into ``out/runs``, byte for byte; then drop the copies no
+    name now holds (each is one of these runs, saved earlier: ``_check_kept_runs_included``)."""
+    old = stored_runs(out) or []
+    for name, run_dir in zip(names, run_dirs):
+        write_text(out / RUNS_DIR / name / RESULTS_FILE, _results_file(run_dir).read_text(encoding="utf-8"))
     for stale in (d for d in old if d.name not in names):
         (stale / RESULTS_FILE).unlink()
         with contextlib.suppress(OSError):  # left as it is if someone put other files there
