@@ -185,8 +185,7 @@ class RunResults:
 
     @classmethod
     def load(cls, path: Path) -> RunResults:
-        path = Path(path)
-        path = path / RESULTS_FILE if path.is_dir() else path
+        path = results_file(path)
         data = _read_json(path)
         if data.get("format") != FORMAT:
             raise T2SError(f"{path} is not a t2s run's results file (format {FORMAT})")
@@ -198,10 +197,15 @@ class RunResults:
             raise T2SError(f"{path} was written by another version of t2s ({err})") from None
 
 
+def results_file(path: Path) -> Path:
+    """A run directory's results.json, or ``path`` itself when it names the file."""
+    path = Path(path)
+    return path / RESULTS_FILE if path.is_dir() else path
+
+
 def metrics_of(path: Path, diag: str = "final") -> Metrics:
     """Metrics of a run directory, its results.json, or a plain ``{"success_matrix": ...}`` file."""
-    path = Path(path)
-    file = path / RESULTS_FILE if path.is_dir() else path
+    file = results_file(path)
     data = _read_json(file)
     if "success_matrix" in data:
         if diag != "final":

@@ -18,7 +18,7 @@ from t2s.files import write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
-from t2s.lifelong.results import RESULTS_FILE, RunResults
+from t2s.lifelong.results import RESULTS_FILE, RunResults, results_file
 from t2s.report import plots
 from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
@@ -265,16 +265,11 @@ def _store_runs(run_dirs: list[Path], names: list[str], out: Path) -> None:
     name now holds (each is one of these runs, saved earlier: ``_check_kept_runs_included``)."""
     old = stored_runs(out) or []
     for name, run_dir in zip(names, run_dirs):
-        write_text(out / RUNS_DIR / name / RESULTS_FILE, _results_file(run_dir).read_text(encoding="utf-8"))
+        write_text(out / RUNS_DIR / name / RESULTS_FILE, results_file(run_dir).read_text(encoding="utf-8"))
     for stale in (d for d in old if d.name not in names):
         (stale / RESULTS_FILE).unlink()
         with contextlib.suppress(OSError):  # left as it is if someone put other files there
             stale.rmdir()
-
-
-def _results_file(run_dir: Path) -> Path:
-    run_dir = Path(run_dir)
-    return run_dir / RESULTS_FILE if run_dir.is_dir() else run_dir
 
 
 def _check_no_run_twice(run_dirs: list[Path], runs: list[RunResults]) -> None:
