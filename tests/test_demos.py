@@ -275,6 +275,12 @@ def test_generate_killed_resumes_then_extends_and_reads_back(tmp_path: Path):
         with pytest.raises(T2SError, match="never overwritten"):
             generate(_request(out, 3, **spec))
 
+    manifest = json.loads((out / MANIFEST).read_text())
+    del manifest["expert_revision"]  # as written before the experts had revisions
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(T2SError, match="expert revision 1 but you asked for .*expert revision 2"):
+        generate(_request(out, 4))  # the first experts' demos are not extended with today's
+
 
 def _as_made_before_action_noise(out: Path, final: Path) -> None:
     """Drop the action-noise entries, as t2s wrote the manifest and files before they existed."""

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from t2s.envs.experts import ARM_DIMS, make_expert, rollout_expert, sample_placement, settle
+from t2s.envs.experts import ARM_DIMS, REVISION, make_expert, rollout_expert, sample_placement, settle
 from t2s.envs.experts.pick_place import pick_place_goal
 from t2s.envs.experts.scene import Scene
 from t2s.envs.libero_env import EnvConfig, make_env
@@ -129,6 +129,7 @@ def test_bench_json_schema(cli, tmp_path) -> None:
     report = json.loads(out.read_text())
     assert report["suite"] == "libero_object" and report["seed"] == 5
     assert report["robot_init_noise"] == EnvConfig.robot_init_noise  # the env's default
+    assert report["expert_revision"] == REVISION
     (task,) = report["tasks"]
     assert task["task_id"] == 1 and task["episodes"] == 1
     assert task["language"] == "pick up the cream cheese and place it in the basket"

@@ -37,6 +37,7 @@ import t2s
 from t2s import T2SError
 from t2s.data.hdf5 import FILE_SUFFIX, DemoFile, merge_demo_files, write_demo_file
 from t2s.data.libero_schema import file_meta, render_demo
+from t2s.envs.experts import REVISION as EXPERT_REVISION
 from t2s.envs.render_profiles import check_render_profile
 from t2s.envs.suites import TaskSpec, get_task
 from t2s.files import atomic_path, directory_lock, save_npz, write_text
@@ -57,10 +58,13 @@ class DatasetSpec:
     # Std (action units) of the noise added to the arm's executed actions, the expert's own
     # action being recorded (DART; see t2s.envs.experts.rollout_expert). 0: plain demos.
     action_noise: float = 0.0
+    # The scripts that made the demos (t2s.envs.experts.REVISION): not a choice, the
+    # installed t2s makes its own revision's demos only.
+    expert_revision: int = field(default=EXPERT_REVISION, init=False)
 
 
 #: Spec fields added after datasets were made: the value every older dataset has.
-LEGACY_SPEC = {"action_noise": 0.0}
+LEGACY_SPEC = {"action_noise": 0.0, "expert_revision": 1}
 
 
 def _stored_spec(stored: dict[str, Any], prefix: str = "") -> dict[str, Any]:

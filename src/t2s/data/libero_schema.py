@@ -95,6 +95,7 @@ def file_meta(env, spec: DatasetSpec) -> FileMeta:
         "t2s_robot_init_noise": spec.robot_init_noise,
         "t2s_action_noise": spec.action_noise,
         "t2s_expert": EXPERT,
+        "t2s_expert_revision": spec.expert_revision,
         "t2s_obs_alignment": "obs[t] is rendered from states[t], the state in which actions[t] was chosen",
         "t2s_actions": "the expert's action in each state" + (
             f"; the simulator executed it with N(0, {spec.action_noise}^2) added to dims 0-5 (DART), "

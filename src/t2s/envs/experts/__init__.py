@@ -7,8 +7,8 @@ and records what a LIBERO demo needs (:mod:`.episode`).
 
 from t2s.envs.experts.control import NOOP
 from t2s.envs.experts.episode import ARM_DIMS, DEFAULT_MAX_STEPS, ExpertEpisode, rollout_expert
-from t2s.envs.experts.expert import Expert, make_expert
+from t2s.envs.experts.expert import REVISION, Expert, make_expert
 from t2s.envs.experts.placement import sample_placement, settle
 
-__all__ = ["ARM_DIMS", "DEFAULT_MAX_STEPS", "NOOP", "Expert", "ExpertEpisode", "make_expert", "rollout_expert",
-           "sample_placement", "settle"]
+__all__ = ["ARM_DIMS", "DEFAULT_MAX_STEPS", "NOOP", "REVISION", "Expert", "ExpertEpisode", "make_expert",
+           "rollout_expert", "sample_placement", "settle"]

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from t2s.envs.experts import DEFAULT_MAX_STEPS, rollout_expert
+from t2s.envs.experts import DEFAULT_MAX_STEPS, REVISION, rollout_expert
 from t2s.envs.libero_env import EnvConfig, make_env
 from t2s.envs.suites import get_task
 from t2s.provenance import versions
@@ -58,11 +58,12 @@ def run_bench(suite: str, task_ids: list[int], episodes: int, seed: int, *,
     """Roll every task's expert ``episodes`` times; the report is rewritten after each task.
 
     The report records the arm's start noise (std, rad, of robosuite's joint noise at each
-    reset) with the stack: success rates measured from one exact start pose and from noisy
-    ones are not the same table.
+    reset) and the scripts' revision with the stack: success rates measured from one exact
+    start pose and from noisy ones, or of other scripts, are not the same table.
     """
     report = {"suite": suite, "seed": seed, "cameras": cameras, "max_steps": max_steps,
-              "robot_init_noise": robot_init_noise, "stack": versions(), "tasks": []}
+              "robot_init_noise": robot_init_noise, "expert_revision": REVISION,
+              "stack": versions(), "tasks": []}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeRemainingColumn())
     with Progress(*columns) as progress:

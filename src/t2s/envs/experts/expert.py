@@ -15,6 +15,12 @@ from t2s.envs.experts.pick_place import pick_and_place, pick_place_goal
 from t2s.envs.experts.primitives import Plan, Script
 from t2s.envs.experts.scene import Scene
 
+#: Which scripts made a dataset's demos; bumped whenever a change alters the demos of a
+#: task, so datasets made by different scripts are never mixed. 1: the first experts;
+#: 2: drawer pulls turn on the way to the handle and pass their waypoints without
+#: stopping, plate pushes pass the point above the plate without stopping.
+REVISION = 2
+
 
 class Expert:
     """Runs one script (a generator of actions) from the current simulator state.
