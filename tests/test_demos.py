@@ -276,10 +276,10 @@ def test_generate_killed_resumes_then_extends_and_reads_back(tmp_path: Path):
             generate(_request(out, 3, **spec))
 
     manifest = json.loads((out / MANIFEST).read_text())
-    del manifest["expert_revision"]  # as written before the experts had revisions
+    manifest["expert_revision"] = 2  # as the scripts of commit 9af1487 wrote it
     (out / MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(T2SError, match="expert revision 1 but you asked for .*expert revision 2"):
-        generate(_request(out, 4))  # the first experts' demos are not extended with today's
+    with pytest.raises(T2SError, match="expert revision 2 but you asked for .*expert revision 1"):
+        generate(_request(out, 4))  # other scripts' demos are not extended with today's
 
 
 def _as_made_before_action_noise(out: Path, final: Path) -> None:

@@ -51,20 +51,3 @@ def test_goal_without_articulated_skill_is_a_clear_error() -> None:
     """``On bowl plate`` (an object, not a table region) is not for these experts."""
     with make_env("libero_goal", 8, cameras=False) as env, pytest.raises(T2SError, match="needs a skill"):
         articulated_script(Scene(env))
-
-
-def test_drawer_pull_never_stops_before_the_grasp() -> None:
-    """The hand reaches the handle in one motion, turning on the way (expert revision 2).
-
-    A demo that comes to rest at a waypoint teaches a policy still states with two next
-    actions (wait, go on); trained on such drawer pulls, T2S hovered in front of the
-    handles. Revision 1 stopped three times before the grasp, turning on the spot once.
-    """
-    with make_env("libero_goal", 0, cameras=False) as env:
-        for e in range(3):
-            ep = rollout_expert(env, seed=demo_attempt_seed(7, 0, e), max_steps=500)
-            assert ep.success, ep.failure_reason
-            close = int(np.argmax(ep.actions[:, 6] > 0))  # the fingers close on the handle
-            speed = np.linalg.norm(np.diff(ep.proprio["ee_pos"][: close + 1], axis=0), axis=1)
-            # the last steps are the slow final approach that settles on the bar
-            assert speed[: close - 10].min() > 2e-3, f"episode {e}: the hand stopped on its way"

@@ -28,7 +28,7 @@ HANDLE_TILT = np.deg2rad(12.0)  # approach slightly downward: the long hand clea
 HANDLE_STANDOFF = 0.07  # pre-grasp distance from the handle along the approach axis
 HANDLE_RAISE = 0.003  # grasp a little above the bar's centre (more table clearance)
 OVERHANG_MARGIN = 0.06  # hand and wrist room around an object, against an open drawer
-SAFE_LIFT = 0.08  # the approach passes this high above the pre-grasp (table clearance)
+SAFE_LIFT = 0.08  # hand height above the handle while it turns to face the drawer
 KNOB_DEPTH = 0.02  # how far below the knob ridge's top the fingers hold it
 KNOB_OVERSHOOT = 0.3  # rad beyond the "on" threshold the knob is turned to
 DISH_MAX_HEIGHT = 0.04  # pushable dishes (plates) are lower than this ...
@@ -117,14 +117,10 @@ def pull_handle(scene: Scene, servo: Servo, region: str) -> P.Plan:
     grasp = drawer.handle + np.array([0.0, 0.0, HANDLE_RAISE])
     pre = grasp - approach * HANDLE_STANDOFF
     top, home = servo.base, scene.grip_pos()
-    # The hand turns to face the drawer on its way to a point above the pre-grasp, and
-    # passes both points without stopping: the demos then hold no still state before the
-    # grasp (where a policy that stopped too would have to guess whether to turn, wait
-    # or go on, and trained on the earlier stop-and-turn demos it hovered there).
+    yield from P.move_to(servo, pre + np.array([0, 0, SAFE_LIFT]), tol=0.02, max_steps=150)
     servo.base, servo.yaw = facing(approach), 0.0
-    yield from P.move_to(servo, pre + np.array([0, 0, SAFE_LIFT]), tol=0.02, max_steps=150,
-                         settle=False)
-    if not (yield from P.move_to(servo, pre, tol=0.01, max_steps=100, settle=False)):
+    yield from P.move_to(servo, pre + np.array([0, 0, SAFE_LIFT]), tol=0.02, max_steps=80)
+    if not (yield from P.move_to(servo, pre, tol=0.01, max_steps=100)):
         return False
     yield from P.move_to(servo, grasp, tol=0.006, max_steps=80, max_speed=0.5)
     yield from P.close(servo, 15)
@@ -293,7 +289,7 @@ def _push_leg(scene: Scene, servo: Servo, obj: str, waypoint: np.ndarray, height
     inside = np.array([*scene.body_pos(obj)[:2], height])
     above = inside + np.array([0.0, 0.0, PUSH_TRAVEL])
     above[2] = max(above[2], scene.grip_pos()[2])
-    yield from P.move_to(servo, above, tol=0.01, max_steps=150, settle=False)
+    yield from P.move_to(servo, above, tol=0.01, max_steps=150)
     yield from P.descend(servo, inside, max_steps=60, max_speed=0.5)
     arrived = False
     for _ in range(150):

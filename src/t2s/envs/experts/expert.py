@@ -15,11 +15,12 @@ from t2s.envs.experts.pick_place import pick_and_place, pick_place_goal
 from t2s.envs.experts.primitives import Plan, Script
 from t2s.envs.experts.scene import Scene
 
-#: Which scripts made a dataset's demos; bumped whenever a change alters the demos of a
-#: task, so datasets made by different scripts are never mixed. 1: the first experts;
-#: 2: drawer pulls turn on the way to the handle and pass their waypoints without
-#: stopping, plate pushes pass the point above the plate without stopping.
-REVISION = 2
+#: Which scripts made a dataset's demos, so that datasets made by different scripts are
+#: never mixed; a change that alters some task's demos takes a number no scripts had.
+#: 1: today's scripts (and every dataset from before revisions were recorded). 2 (commit
+#: 9af1487, not kept): drawer pulls and plate pushes passed their waypoints without
+#: stopping; T2S imitated those demos worse (benchmarks/results/single_task.md).
+REVISION = 1
 
 
 class Expert:

@@ -27,22 +27,15 @@ def move_to(
     tol: float = 0.008,
     max_steps: int = 150,
     max_speed: float = 1.0,
-    settle: bool = True,
 ) -> Plan:
     """Servo the grip site to ``target`` (fixed, or re-evaluated each step) until reached.
-
-    ``settle=False`` makes the target a via point: the phase ends as soon as the hand is
-    within ``tol`` and turned, still moving. A demo that comes to rest at every waypoint
-    teaches a policy still states whose next action is ambiguous (wait, or go on), where
-    a learned policy may hover for good.
 
     Returns False when ``max_steps`` pass first (an unreachable target, a collision).
     """
     goal = target if callable(target) else (lambda: target)
-    still = 0.002 if settle else np.inf
     servo.clear_history()
     for _ in range(max_steps):
-        if servo.reached(goal(), tol, still=still):
+        if servo.reached(goal(), tol):
             return True
         yield servo.action(goal(), max_speed)
     return False
