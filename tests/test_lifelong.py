@@ -8,7 +8,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
@@ -17,6 +17,7 @@ import torch
 from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 from t2s import T2SError
 from t2s.data.features import build_features
+from t2s.data.generate import DatasetSpec
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RESULTS_FILE, RunResults
@@ -54,6 +55,7 @@ def test_every_algorithm_runs_the_protocol_on_two_tasks(data: Path, tmp_path: Pa
     assert results.finished_tasks == 2
     stored = RunResults.load(tmp_path / algo)
     assert stored.config["profile"] == "smoke" and stored.provenance["versions"]["torch"] == torch.__version__
+    assert stored.data_spec == asdict(DatasetSpec(image_size=SMALL_SIZE))  # how its demos were made
     if stored.joint:
         assert [(e.after_task, e.task) for e in stored.evaluations] == [(1, 0), (1, 1)]
         assert 0.0 <= stored.final_success() <= 1.0

@@ -166,15 +166,23 @@ def _fmt_spec(values: dict[str, Any]) -> str:
     return ", ".join(f"{k.removeprefix('t2s_').replace('_', ' ')} {v}" for k, v in values.items())
 
 
+def dataset_spec(out_dir: Path) -> dict[str, Any]:
+    """The spec a t2s demo directory was made with; {} for one without a manifest (LIBERO's files)."""
+    path = Path(out_dir) / MANIFEST
+    if not path.exists():
+        return {}
+    try:
+        return _stored_spec(json.loads(path.read_text(encoding="utf-8")))
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise T2SError(f"{path} is not valid JSON ({err}); delete it or choose another --out") from None
+
+
 def _check_manifest(req: GenerateRequest) -> None:
     """Refuse a directory made with another spec; write the spec for the next run."""
     path = req.out_dir / MANIFEST
     want = asdict(req.spec)
     if path.exists():
-        try:
-            have = _stored_spec(json.loads(path.read_text(encoding="utf-8")))
-        except (json.JSONDecodeError, AttributeError) as err:
-            raise T2SError(f"{path} is not valid JSON ({err}); delete it or choose another --out") from None
+        have = dataset_spec(req.out_dir)
         if have != want:
             raise T2SError(
                 f"{req.out_dir} holds demos made with {_fmt_spec(have)} but you asked for "

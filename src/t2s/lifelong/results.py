@@ -57,6 +57,9 @@ class RunResults:
     seed: int
     provenance: dict[str, Any]
     data: str = ""
+    #: how the demos were made (the demo directory's manifest: action noise, dataset seed,
+    #: expert revision...); {} for LIBERO's own files, or runs from before it was recorded
+    data_spec: dict[str, Any] = field(default_factory=dict)
     #: per task: its feature cache (path, key) and the demo file's sha256 it was built from
     features: list[dict[str, str]] = field(default_factory=list)
     algo_options: dict[str, Any] = field(default_factory=dict)

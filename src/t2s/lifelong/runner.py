@@ -37,6 +37,7 @@ import torch
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import TaskFeatures, load_features
+from t2s.data.generate import dataset_spec
 from t2s.files import atomic_path, directory_lock
 from t2s.lifelong.algorithms import Stage, algorithm_class
 from t2s.lifelong.config import RunConfig
@@ -140,7 +141,8 @@ class LifelongRun:
             suite=req.suite, algo=req.algo, task_ids=list(req.task_ids),
             instructions=[features[k].instruction for k in range(len(req.task_ids))],
             config=algo.config.to_dict(), seed=req.config.seed, provenance=provenance(),
-            data=str(Path(req.data).resolve()), algo_options=dict(req.algo_options),
+            data=str(Path(req.data).resolve()), data_spec=dataset_spec(req.data),
+            algo_options=dict(req.algo_options),
             features=[{"path": str(Path(f.path).resolve()), "key": f.meta["key"],
                        "source_sha256": f.meta["source_sha256"]}
                       for f in features.values()],
