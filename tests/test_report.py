@@ -19,7 +19,8 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
     config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30},
               **({"policy": policy} if policy else {})}
     run = RunResults("libero_goal", algo, list(task_ids), ["a", "b"], config, seed, {"git_commit": "abc"},
-                     finished_tasks=2, algo_options=options or {})
+                     finished_tasks=2, algo_options=options or {},
+                     data_spec={"seed": 0, "action_noise": 0.1, "expert_revision": 1})
     for i, row in enumerate(rates):
         run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
         run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
@@ -99,6 +100,7 @@ def test_report_json_records_every_run_with_every_diagonal_reading(tmp_path: Pat
     assert (first["suite"], first["algorithm"], first["seed"], first["profile"], first["commit"]) == \
         ("libero_goal", "t2s", 0, "smoke", "abc")
     assert first["config"]["train"]["epochs"] == 2 and first["episodes_per_evaluation"] == 10
+    assert first["data_spec"] == {"seed": 0, "action_noise": 0.1, "expert_revision": 1}
     assert first["success_matrix"] == [[0.8, None], [0.8, 0.9]]
     # final diagonal 0.8, 0.9; epoch-1 evaluations hold half of it (4/10, 4/10 rounded down from 4.5)
     assert first["metrics"]["final"]["fwt"] == pytest.approx(0.85)

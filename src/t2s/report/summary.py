@@ -101,7 +101,7 @@ def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
         "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "algo_options": run.algo_options,
         "seed": run.seed,
         "profile": config.get("profile"), "commit": run.provenance.get("git_commit"), "config": config,
-        "task_ids": run.task_ids, "success_matrix": run.matrix(),
+        "data_spec": run.data_spec, "task_ids": run.task_ids, "success_matrix": run.matrix(),
         "episodes_per_evaluation": config.get("eval", {}).get("episodes"),
         "metrics": None if run.joint else metrics_by_diag(run),
         "mean_final_success": run.final_success(),
