@@ -14,13 +14,15 @@ from t2s.report import write_report
 
 def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
          audit: dict[str, bool] | None = None, options: dict | None = None, policy: dict | None = None,
-         task_ids: tuple[int, int] = (8, 3)) -> Path:
-    """A finished two-task run with the given success matrix (epoch-1 evaluations too)."""
+         task_ids: tuple[int, int] = (8, 3), demos: tuple[str, str] | None = None) -> Path:
+    """A finished two-task run with the given success matrix (epoch-1 evaluations too), which
+    learned from demo files of these SHA-256s (None: a run from before they were recorded)."""
     config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30},
               **({"policy": policy} if policy else {})}
     run = RunResults("libero_goal", algo, list(task_ids), ["a", "b"], config, seed, {"git_commit": "abc"},
                      finished_tasks=2, algo_options=options or {},
-                     data_spec={"seed": 0, "action_noise": 0.1, "expert_revision": 1})
+                     data_spec={"seed": 0, "action_noise": 0.1, "expert_revision": 1},
+                     features=[{"path": "", "key": "", "source_sha256": sha} for sha in demos or ()])
     for i, row in enumerate(rates):
         run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
         run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
@@ -236,6 +238,20 @@ def test_sanity_checks_mark_what_holds_and_what_contradicts_the_paper(tmp_path: 
     assert "- ✓ paper: er better than sequential on NBT (36 vs 70); here 10.0 vs 80.0" in section
     assert "er better than sequential on FWT" not in section and "sequential better than er on FWT" not in section
     assert "t2s" not in section and "multitask" not in section
+
+
+def test_sanity_checks_that_every_run_learned_from_the_same_demos(tmp_path: Path):
+    same = ("a" * 64, "b" * 64)
+    runs = [_run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]], demos=same),
+            _run(tmp_path, "t2s", "t2s", 0, [[0.9], [0.9, 0.9]], demos=same),
+            _run(tmp_path, "old", "er", 0, [[0.9], [0.5, 0.9]])]  # no hashes recorded: not compared
+    section = write_report(runs, tmp_path / "same").read_text().split("## Sanity checks")[1]
+    assert "- ✓ all 2 runs learned each task from the same demo file" in section
+    runs.append(_run(tmp_path, "other", "er", 1, [[0.9], [0.5, 0.9]], demos=("a" * 64, "c" * 64)))
+    section = write_report(runs, tmp_path / "differ").read_text().split("## Sanity checks")[1]
+    assert ("- ✗ the runs did not all learn from the same demos: task 3: sequential seed 0, t2s seed 0 (bbbbbbbb)"
+            " / er seed 1 (cccccccc)") in section
+    assert "task 8" not in section.split("\n- ")[1]  # task 8's file is the same in every run
 
 
 def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: list[bool]) -> Path:

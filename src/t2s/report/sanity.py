@@ -3,6 +3,7 @@ methods' design and the paper put it, and where not, say so.
 
 Per suite, under the ``final`` reading of the diagonal, means over a row's runs (seeds):
 
+- every run learned each task from the same demo file, or no comparison is fair;
 - every replay, distillation or packing method forgets less than SEQUENTIAL (NBT);
 - Multitask, trained on every task at once, is the upper bound on mean final success;
 - every pair of methods the paper separates (means further apart than their two standard
@@ -21,9 +22,10 @@ from t2s.report.paper import TABLE_I
 from t2s.report.summary import metrics_by_diag, row_labels
 
 FORGET_LESS = ("er", "packnet", "m2distill", "lotus", "t2s")
-INTRO = ("What a reader checks first, per suite, under the `final` reading (means over a row's seeds; rows with "
-         "options or another task order left out): replay, distillation, packing and T2S forget less than "
-         "SEQUENTIAL; Multitask is the upper bound on mean final success; every pair of methods the paper "
+INTRO = ("What a reader checks first, per suite: every run learned each task from the same demo file; then under "
+         "the `final` reading (means over a row's seeds; rows with options or another task order left out): "
+         "replay, distillation, packing and T2S forget less than SEQUENTIAL; Multitask is the upper bound on "
+         "mean final success; every pair of methods the paper "
          "separates (means further apart than their two standard errors) is in the paper's order. A ✗ is a "
          "contradiction to look into, with its numbers.")
 METRICS = (("fwt", "FWT", 1), ("nbt", "NBT", -1), ("auc", "AUC", 1))  # key, name, +1: higher is better
@@ -48,11 +50,33 @@ def _means(runs: list[RunResults]) -> dict[str, dict[str, dict[str, float]]]:
     return out
 
 
+def _same_demos(runs: list[RunResults], suite: str) -> tuple[bool, str] | None:
+    """Whether every run of ``suite`` learned each task from the same demo file (by SHA-256).
+
+    Methods compare fairly only on the same demos; runs from before the hashes were
+    recorded are left out, and None means fewer than two runs are left to compare.
+    """
+    files: dict[int, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    compared = [(run, label) for run, label in zip(runs, row_labels(runs)) if run.suite == suite and run.features]
+    for run, label in compared:
+        for task, entry in zip(run.task_ids, run.features):
+            files[task][entry["source_sha256"]].append(f"{label} seed {run.seed}")
+    if len(compared) < 2:
+        return None
+    differ = {task: by_file for task, by_file in sorted(files.items()) if len(by_file) > 1}
+    if not differ:
+        return True, f"all {len(compared)} runs learned each task from the same demo file"
+    detail = "; ".join(f"task {task}: " + " / ".join(f"{', '.join(who)} ({sha[:8]})" for sha, who in by_file.items())
+                       for task, by_file in differ.items())
+    return False, f"the runs did not all learn from the same demos: {detail}"
+
+
 def sanity_md(runs: list[RunResults]) -> list[str]:
     """The report's sanity section: one line per check that applies, ✓ or ✗ with the numbers."""
     lines = []
     for suite, algos in sorted(_means(runs).items()):
-        checks = []
+        demos = _same_demos(runs, suite)
+        checks = [] if demos is None else [demos]
         seq = algos.get("sequential", {}).get("nbt")
         for algo in FORGET_LESS:
             nbt = algos.get(algo, {}).get("nbt")
