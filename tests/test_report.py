@@ -249,8 +249,8 @@ def test_sanity_checks_that_every_run_learned_from_the_same_demos(tmp_path: Path
     assert "- ✓ all 2 runs learned each task from the same demo file" in section
     runs.append(_run(tmp_path, "other", "er", 1, [[0.9], [0.5, 0.9]], demos=("a" * 64, "c" * 64)))
     section = write_report(runs, tmp_path / "differ").read_text().split("## Sanity checks")[1]
-    assert ("- ✗ the runs did not all learn from the same demos: task 3: sequential seed 0, t2s seed 0 (bbbbbbbb)"
-            " / er seed 1 (cccccccc)") in section
+    assert "- ✗ the runs did not all learn from the same demo files" in section
+    assert "task 3: sequential seed 0, t2s seed 0 (bbbbbbbb) / er seed 1 (cccccccc)" in section
     assert "task 8" not in section.split("\n- ")[1]  # task 8's file is the same in every run
 
 

@@ -68,7 +68,8 @@ def _same_demos(runs: list[RunResults], suite: str) -> tuple[bool, str] | None:
         return True, f"all {len(compared)} runs learned each task from the same demo file"
     detail = "; ".join(f"task {task}: " + " / ".join(f"{', '.join(who)} ({sha[:8]})" for sha, who in by_file.items())
                        for task, by_file in differ.items())
-    return False, f"the runs did not all learn from the same demos: {detail}"
+    return False, (f"the runs did not all learn from the same demo files (demos made again by another commit "
+                   f"differ as files even where they are equal: their provenance differs): {detail}")
 
 
 def sanity_md(runs: list[RunResults]) -> list[str]:
