@@ -174,7 +174,8 @@ def dataset_spec(out_dir: Path) -> dict[str, Any]:
     try:
         return _stored_spec(json.loads(path.read_text(encoding="utf-8")))
     except (json.JSONDecodeError, AttributeError) as err:
-        raise T2SError(f"{path} is not valid JSON ({err}); delete it or choose another --out") from None
+        raise T2SError(f"{path}, the demo directory's manifest, is not valid JSON ({err}): delete it "
+                       "(generating into the directory writes it again) or use another directory") from None
 
 
 def _check_manifest(req: GenerateRequest) -> None:

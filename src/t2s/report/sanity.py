@@ -1,9 +1,9 @@
 """The checks a reader of Table I makes first, made for them: does each number sit where the
 methods' design and the paper put it, and where not, say so.
 
-Per suite, under the ``final`` reading of the diagonal, means over a row's runs (seeds):
+Per suite, every run learned each task from the same demo file, or no comparison is fair;
+and under the ``final`` reading of the diagonal, means over a row's runs (seeds):
 
-- every run learned each task from the same demo file, or no comparison is fair;
 - every replay, distillation or packing method forgets less than SEQUENTIAL (NBT);
 - Multitask, trained on every task at once, is the upper bound on mean final success;
 - every pair of methods the paper separates (means further apart than their two standard
