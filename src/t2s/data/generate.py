@@ -180,10 +180,8 @@ def dataset_spec(out_dir: Path) -> dict[str, Any]:
 
 def _check_manifest(req: GenerateRequest) -> None:
     """Refuse a directory made with another spec; write the spec for the next run."""
-    path = req.out_dir / MANIFEST
-    want = asdict(req.spec)
-    if path.exists():
-        have = dataset_spec(req.out_dir)
+    want, have = asdict(req.spec), dataset_spec(req.out_dir)
+    if have:
         if have != want:
             raise T2SError(
                 f"{req.out_dir} holds demos made with {_fmt_spec(have)} but you asked for "
@@ -192,7 +190,7 @@ def _check_manifest(req: GenerateRequest) -> None:
             )
         return
     req.out_dir.mkdir(parents=True, exist_ok=True)
-    write_text(path, json.dumps({**want, "t2s_version": t2s.__version__}, indent=2) + "\n")
+    write_text(req.out_dir / MANIFEST, json.dumps({**want, "t2s_version": t2s.__version__}, indent=2) + "\n")
 
 
 # -- worker side: one env per process, kept while the task stays the same -----------------

@@ -56,13 +56,13 @@ def _same_demos(runs: list[RunResults], suite: str) -> tuple[bool, str] | None:
     Methods compare fairly only on the same demos; runs from before the hashes were
     recorded are left out, and None means fewer than two runs are left to compare.
     """
-    files: dict[int, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     compared = [(run, label) for run, label in zip(runs, row_labels(runs)) if run.suite == suite and run.features]
+    if len(compared) < 2:
+        return None
+    files: dict[int, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     for run, label in compared:
         for task, entry in zip(run.task_ids, run.features):
             files[task][entry["source_sha256"]].append(f"{label} seed {run.seed}")
-    if len(compared) < 2:
-        return None
     differ = {task: by_file for task, by_file in sorted(files.items()) if len(by_file) > 1}
     if not differ:
         return True, f"all {len(compared)} runs learned each task from the same demo file"
