@@ -108,6 +108,29 @@ def _replace(f: h5py.File, key: str, data: np.ndarray) -> None:
     f[key] = data
 
 
+def test_content_hash_ignores_provenance_and_paths_but_not_the_data(official, tmp_path: Path):
+    from t2s.files import file_sha256
+
+    path, _ = official
+    again = tmp_path / "made_again" / path.name
+    again.parent.mkdir()
+    write_official_fixture(again)
+    _edit(again, lambda f: f["data"].attrs.update({"t2s_git_commit": "another", "bddl_file_name": "/elsewhere.bddl"}))
+    with DemoFile(path) as a, DemoFile(again) as b:
+        assert a.content_sha256() == b.content_sha256()
+    assert file_sha256(path) != file_sha256(again)
+    def one_pixel(f: h5py.File) -> None:
+        image = f["data/demo_1/obs/agentview_rgb"]
+        image[0, 0, 0, 0] = (int(image[0, 0, 0, 0]) + 1) % 256
+
+    for edit in (one_pixel,
+                 lambda f: f["data"].attrs.__setitem__("bddl_file_content", "(define (problem other))")):
+        write_official_fixture(again)
+        _edit(again, edit)
+        with DemoFile(path) as a, DemoFile(again) as b:
+            assert a.content_sha256() != b.content_sha256()
+
+
 @pytest.mark.parametrize(
     ("edit", "names"),
     [

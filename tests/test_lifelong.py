@@ -287,10 +287,9 @@ def test_killed_run_resumes_to_the_same_results(cli, data: Path, uninterrupted, 
     proc = subprocess.Popen([sys.executable, "-m", "t2s.cli.main", *common, "--out", str(cut)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
-    while not checkpoint_path(cut, 0).exists():
+    while not checkpoint_path(cut, 0).exists():  # task 0 done: the kill lands in task 1, seconds long
         assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.2)
-    time.sleep(1.0)  # into task 1
+        time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     finished = RunResults.load(cut).finished_tasks

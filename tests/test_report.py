@@ -14,15 +14,18 @@ from t2s.report import write_report
 
 def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
          audit: dict[str, bool] | None = None, options: dict | None = None, policy: dict | None = None,
-         task_ids: tuple[int, int] = (8, 3), demos: tuple[str, str] | None = None) -> Path:
+         task_ids: tuple[int, int] = (8, 3), demos: tuple[str, str] | None = None,
+         contents: tuple[str, str] | None = None) -> Path:
     """A finished two-task run with the given success matrix (epoch-1 evaluations too), which
-    learned from demo files of these SHA-256s (None: a run from before they were recorded)."""
+    learned from demo files of these SHA-256s (None: a run from before they were recorded),
+    whose contents have the SHA-256s ``contents`` (None: a run from before those)."""
     config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30},
               **({"policy": policy} if policy else {})}
     run = RunResults("libero_goal", algo, list(task_ids), ["a", "b"], config, seed, {"git_commit": "abc"},
                      finished_tasks=2, algo_options=options or {},
                      data_spec={"seed": 0, "action_noise": 0.1, "expert_revision": 1},
-                     features=[{"path": "", "key": "", "source_sha256": sha} for sha in demos or ()])
+                     features=[{"path": "", "key": "", "source_sha256": sha, "source_content_sha256": content}
+                               for sha, content in zip(demos or (), contents or (None, None))])
     for i, row in enumerate(rates):
         run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 100}])
         run.evaluations.append(Evaluation(i, 1, i, 10, round(10 * row[i] / 2), seconds=60.0))
@@ -252,6 +255,23 @@ def test_sanity_checks_that_every_run_learned_from_the_same_demos(tmp_path: Path
     assert "- ✗ the runs did not all learn from the same demo files" in section
     assert "task 3: sequential seed 0, t2s seed 0 (bbbbbbbb) / er seed 1 (cccccccc)" in section
     assert "task 8" not in section.split("\n- ")[1]  # task 8's file is the same in every run
+
+
+def test_demos_made_again_are_the_same_demos_by_content(tmp_path: Path):
+    """Regenerated at another commit, equal demos differ as files but not in content."""
+    content = ("1" * 64, "2" * 64)
+    runs = [_run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]], demos=("a" * 64, "b" * 64), contents=content),
+            _run(tmp_path, "t2s", "t2s", 0, [[0.9], [0.9, 0.9]], demos=("c" * 64, "d" * 64), contents=content)]
+    section = write_report(runs, tmp_path / "same").read_text().split("## Sanity checks")[1]
+    assert "- ✓ all 2 runs learned each task from the same demos" in section
+    runs.append(_run(tmp_path, "er", "er", 0, [[0.9], [0.5, 0.9]], demos=("a" * 64, "b" * 64),
+                     contents=("1" * 64, "3" * 64)))
+    section = write_report(runs, tmp_path / "differ").read_text().split("## Sanity checks")[1]
+    assert "- ✗ the runs did not all learn from the same demos: task 3:" in section
+    assert "(33333333)" in section and "compared as files" not in section
+    runs.append(_run(tmp_path, "old", "ewc", 0, [[0.9], [0.5, 0.9]], demos=("a" * 64, "b" * 64)))  # no content hash
+    section = write_report(runs, tmp_path / "files").read_text().split("## Sanity checks")[1]
+    assert "- ✗ the runs did not all learn from the same demo files (compared as files" in section
 
 
 def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: list[bool]) -> Path:

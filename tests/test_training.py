@@ -13,6 +13,7 @@ import torch
 
 from conftest import SMALL_SUITE, SMALL_TASK, video_frames
 from t2s import T2SError
+from t2s.data import DemoFile
 from t2s.data.dataset import WindowDataset
 from t2s.data.features import build_features, open_features
 from t2s.lifelong.config import RunConfig, profile
@@ -147,6 +148,9 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     assert stored["provenance"]["versions"]["torch"] == torch.__version__ and "git_commit" in stored["provenance"]
     assert (stored["trained_tasks"], stored["finished_tasks"], stored["evaluations"]) == (1, 0, [])
     assert stored["features"][0]["source_sha256"] and stored["features"][0]["key"]
+    [demo_file] = small_demos.glob("*_demo.hdf5")
+    with DemoFile(demo_file) as demos:
+        assert stored["features"][0]["source_content_sha256"] == demos.content_sha256()
     again = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                 "--out", str(run), "--profile", "smoke")
     assert again.returncode == 2 and "--overwrite" in again.stderr

@@ -6,7 +6,8 @@ encoders' identities and the instruction embedded, so a regenerated dataset, a c
 encoder or a task's new wording can never be read stale (it simply has another key)::
 
     <cache>/<task name>-<key>/
-        meta.json           format, key, source file + sha256, encoder identities, instruction,
+        meta.json           format, key, source file + sha256 (of the file, and of its content
+                            without provenance: ``DemoFile.content_sha256``), encoder identities, instruction,
                             suite/task id, render profile, demo lengths
         agentview.npy       (steps, *feature shape) float16, memory-mapped
         eye_in_hand.npy     same, the wrist camera
@@ -210,6 +211,7 @@ def _meta(demos: DemoFile, target: Path, vision, language) -> dict[str, Any]:
         "key": target.name.rsplit("-", 1)[1],
         "source": str(demos.path.resolve()),
         "source_sha256": file_sha256(demos.path),
+        "source_content_sha256": demos.content_sha256(),
         "vision": vision.identity,
         "language": language.identity,
         "vision_form": vision.form,

@@ -25,6 +25,7 @@ One deliberate difference from the official files: there ``obs[t]`` was observed
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections.abc import Iterator, Sequence
@@ -60,6 +61,8 @@ DATA_ATTRS = (
     "env_name", "problem_info", "bddl_file_name", "bddl_file_content", "env_args",
     "macros_image_convention", "num_demos", "total",
 )
+#: The data attributes that describe the task (``content_sha256``); the others are paths or counts.
+CONTENT_ATTRS = ("env_name", "problem_info", "bddl_file_content", "macros_image_convention")
 #: robosuite's names: "opengl" images are upside down, "opencv" ones upright.
 IMAGE_CONVENTIONS = ("opencv", "opengl")
 T2S_PREFIX = "t2s_"
@@ -206,6 +209,27 @@ class DemoFile:
 
     def __iter__(self) -> Iterator[Demo]:
         return (self.read(i) for i in range(len(self)))
+
+    def content_sha256(self) -> str:
+        """SHA-256 of what a policy learns from: every demo's arrays and initial state, and the
+        task's description (instruction, BDDL, env name), without paths or t2s's provenance.
+
+        A file's own SHA-256 changes when the same recipe is generated again at another commit
+        (its ``t2s_*`` attributes record the commit and timings); this one does not, so runs
+        learned from regenerated, identical demos are recognised as learned from the same data.
+        """
+        digest = hashlib.sha256()
+        attrs = self._file["data"].attrs
+        for key in CONTENT_ATTRS:
+            digest.update(repr((key, _as_str(attrs[key]))).encode())
+        for name in self.demo_names:
+            group = self._file[f"data/{name}"]
+            for key, value in [("init_state", np.asarray(group.attrs["init_state"])),
+                               *((key, self._load(group, key)) for key in STEP_SHAPES)]:
+                value = np.ascontiguousarray(value)
+                digest.update(repr((name, key, value.dtype.str, value.shape)).encode())
+                digest.update(value.data)
+        return digest.hexdigest()
 
     @property
     def image_size(self) -> tuple[int, int]:

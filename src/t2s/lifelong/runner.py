@@ -144,7 +144,8 @@ class LifelongRun:
             data=str(Path(req.data).resolve()), data_spec=dataset_spec(req.data),
             algo_options=dict(req.algo_options),
             features=[{"path": str(Path(f.path).resolve()), "key": f.meta["key"],
-                       "source_sha256": f.meta["source_sha256"]}
+                       "source_sha256": f.meta["source_sha256"],
+                       "source_content_sha256": f.meta.get("source_content_sha256")}  # None: a cache from before
                       for f in features.values()],
             joint=len(plan) == 1 and len(plan[0].trains) > 1, stages=[list(stage.trains) for stage in plan],
         )

@@ -51,25 +51,30 @@ def _means(runs: list[RunResults]) -> dict[str, dict[str, dict[str, float]]]:
 
 
 def _same_demos(runs: list[RunResults], suite: str) -> tuple[bool, str] | None:
-    """Whether every run of ``suite`` learned each task from the same demo file (by SHA-256).
+    """Whether every run of ``suite`` learned each task from the same demos.
 
-    Methods compare fairly only on the same demos; runs from before the hashes were
-    recorded are left out, and None means fewer than two runs are left to compare.
+    Methods compare fairly only on the same demos. Demos are compared by content
+    (``DemoFile.content_sha256``) where every run recorded it, so demos generated again at
+    another commit count as the same; otherwise by the files' SHA-256. Runs from before the
+    hashes were recorded are left out, and None means fewer than two runs are left to compare.
     """
     compared = [(run, label) for run, label in zip(runs, row_labels(runs)) if run.suite == suite and run.features]
     if len(compared) < 2:
         return None
+    by_content = all(entry.get("source_content_sha256") for run, _ in compared for entry in run.features)
+    hash_key, what = ("source_content_sha256", "demos") if by_content else ("source_sha256", "demo files")
     files: dict[int, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     for run, label in compared:
         for task, entry in zip(run.task_ids, run.features):
-            files[task][entry["source_sha256"]].append(f"{label} seed {run.seed}")
+            files[task][entry[hash_key]].append(f"{label} seed {run.seed}")
     differ = {task: by_file for task, by_file in sorted(files.items()) if len(by_file) > 1}
     if not differ:
-        return True, f"all {len(compared)} runs learned each task from the same demo file"
+        return True, f"all {len(compared)} runs learned each task from the same {what}"
     detail = "; ".join(f"task {task}: " + " / ".join(f"{', '.join(who)} ({sha[:8]})" for sha, who in by_file.items())
                        for task, by_file in differ.items())
-    return False, (f"the runs did not all learn from the same demo files (demos made again by another commit "
-                   f"differ as files even where they are equal: their provenance differs): {detail}")
+    caveat = "" if by_content else (" (compared as files: demos made again by another commit differ as files even "
+                                    "where they are equal, and a run from before content hashes has none)")
+    return False, f"the runs did not all learn from the same {what}{caveat}: {detail}"
 
 
 def sanity_md(runs: list[RunResults]) -> list[str]:
