@@ -359,3 +359,20 @@ def test_a_report_never_drops_a_run_it_keeps_nor_counts_one_run_twice(tmp_path: 
 def _tables(text: str) -> list[str]:
     """The report's table rows, less the lines naming where each run was read from."""
     return [line for line in text.splitlines() if line.startswith("|") and "`" not in line]
+
+
+def test_a_joint_run_shows_the_one_row_it_filled_and_no_learning_curves(tmp_path: Path):
+    config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": 10, "max_steps": 30}}
+    run = RunResults("libero_goal", "multitask", [8, 3, 5], ["a", "b", "c"], config, 0, {"git_commit": "abc"},
+                     finished_tasks=3, joint=True, stages=[[0, 1, 2]])
+    run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 120.0, "samples": 300}])
+    run.evaluations += [Evaluation(2, None, j, 10, successes, seconds=60.0) for j, successes in enumerate((4, 10, 7))]
+    run.save(tmp_path / "mt")
+    report = write_report([tmp_path / "mt"], tmp_path / "report")
+    text = report.read_text()
+    assert "| 1–3 | 40 | 100 | 70 |" in text
+    assert "| 1 |  |" not in text and "| 3 | 40" not in text  # no empty rows, nor a row named after one task
+    assert "| multitask | 70.0 | – | – |" in text  # its mean final success, no transfer metrics
+    assert not list(report.parent.glob("*_curves.png")) and "_curves.png" not in text
+    height, width = mpimg.imread(next(report.parent.glob("*_matrix.png"))).shape[:2]
+    assert height < width  # one row of three tasks: wider than tall

@@ -106,6 +106,12 @@ class RunResults:
             return [list(s) for s in self.stages]
         return [list(range(len(self.task_ids)))] if self.joint else [[t] for t in range(len(self.task_ids))]
 
+    def filled_rows(self) -> list[tuple[str, int]]:
+        """(label, row of ``matrix``) of each finished stage: a joint stage fills only the row of
+        its last task, labelled by the tasks it trained ("3" alone, "1–6" together; 1-based)."""
+        groups = [g for g in self.stage_groups() if max(g) < self.finished_tasks]
+        return [(f"{min(g) + 1}–{max(g) + 1}" if len(g) > 1 else str(g[0] + 1), max(g)) for g in groups]
+
     def stage_matrix(self) -> list[list[float | None]]:
         """R[i][j]: the mean success on stage j's tasks after finishing stage i — the task
         matrix itself when every stage is one task (LOTUS's protocol starts with a stage of six)."""

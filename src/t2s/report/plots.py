@@ -24,16 +24,17 @@ def _save(fig, path: Path) -> Path:
 
 def success_matrix(run: RunResults, path: Path) -> Path:
     """Heatmap of r[i][j] (%), the entries written in the cells."""
-    m = np.array([[np.nan if v is None else 100 * v for v in row] for row in run.matrix()], dtype=float)
-    size = max(3.0, 0.55 * len(m) + 1.5)
-    fig, ax = plt.subplots(figsize=(size + 1, size))
+    rows = run.filled_rows()
+    matrix = run.matrix()
+    m = np.array([[np.nan if v is None else 100 * v for v in matrix[i]] for _, i in rows], dtype=float)
+    size = max(3.0, 0.55 * len(matrix) + 1.5)
+    fig, ax = plt.subplots(figsize=(size + 1, max(2.0, 0.55 * len(rows) + 1.5)))
     image = ax.imshow(m, vmin=0, vmax=100, cmap="viridis")
     for (i, j), v in np.ndenumerate(m):
         if not np.isnan(v):
             ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="white" if v < 60 else "black", fontsize=8)
-    ticks = range(len(m))
-    ax.set_xticks(ticks, [str(t + 1) for t in ticks])
-    ax.set_yticks(ticks, [str(t + 1) for t in ticks])
+    ax.set_xticks(range(len(matrix)), [str(t + 1) for t in range(len(matrix))])
+    ax.set_yticks(range(len(rows)), [label for label, _ in rows])
     ax.set_xlabel("task evaluated")
     ax.set_ylabel("after learning task")
     ax.set_title(f"{run.algo} on {run.suite}: success %")
@@ -41,20 +42,21 @@ def success_matrix(run: RunResults, path: Path) -> Path:
     return _save(fig, path)
 
 
-def learning_curves(run: RunResults, path: Path) -> Path:
-    """Success of the current task at each in-training evaluation, one line per task."""
+def learning_curves(run: RunResults, path: Path) -> Path | None:
+    """Success of the current task at each in-training evaluation, one line per task (None:
+    the run evaluated no task while it trained, as a joint stage never does)."""
+    curves = {k: curve for k in range(run.finished_tasks) if (curve := run.curve(k))}
+    if not curves:
+        return None
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for k in range(run.finished_tasks):
-        curve = run.curve(k)
-        if curve:
-            ax.plot([e.epoch for e in curve], [100 * e.rate for e in curve], marker="o", label=f"task {k + 1}")
+    for k, curve in curves.items():
+        ax.plot([e.epoch for e in curve], [100 * e.rate for e in curve], marker="o", label=f"task {k + 1}")
     ax.set_xlabel("epoch")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("current-task success %")
     ax.set_ylim(-3, 103)
     ax.set_title(f"{run.algo} on {run.suite}: learning the current task")
-    if run.finished_tasks:
-        ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
     return _save(fig, path)
 
 

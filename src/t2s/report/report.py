@@ -92,8 +92,8 @@ def _matrix_md(run: RunResults) -> str:
     matrix = run.matrix()
     lines = ["| after \\ task | " + " | ".join(str(j + 1) for j in range(len(matrix))) + " |",
              "|---|" + "---|" * len(matrix)]
-    for i, row in enumerate(matrix):
-        lines.append(f"| {i + 1} | " + " | ".join("" if v is None else f"{100 * v:.0f}" for v in row) + " |")
+    for label, i in run.filled_rows():
+        lines.append(f"| {label} | " + " | ".join("" if v is None else f"{100 * v:.0f}" for v in matrix[i]) + " |")
     return "\n".join(lines)
 
 
@@ -194,9 +194,9 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
         if is_single_task(run):
             continue
         figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
-                   plots.learning_curves(run, out / f"{name}_curves.png")]
-        tokens = plots.token_usage(run, out / f"{name}_tokens.png")
-        figures += [tokens] if tokens else []
+                   plots.learning_curves(run, out / f"{name}_curves.png"),
+                   plots.token_usage(run, out / f"{name}_tokens.png")]
+        figures = [figure for figure in figures if figure]
         config = run.config
         parts += [
             f"## {run.label} on {run.suite}, seed {run.seed}", "",
