@@ -119,6 +119,7 @@ def test_content_hash_ignores_provenance_and_paths_but_not_the_data(official, tm
     with DemoFile(path) as a, DemoFile(again) as b:
         assert a.content_sha256() == b.content_sha256()
     assert file_sha256(path) != file_sha256(again)
+
     def one_pixel(f: h5py.File) -> None:
         image = f["data/demo_1/obs/agentview_rgb"]
         image[0, 0, 0, 0] = (int(image[0, 0, 0, 0]) + 1) % 256
