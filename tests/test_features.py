@@ -8,11 +8,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from conftest import SMALL_DEMOS, SMALL_SIZE, SMALL_SUITE, SMALL_TASK
 from t2s import T2SError
 from t2s.data import DemoFile
-from t2s.data.features import PARTIAL_SUFFIX, build_features, load_features, open_features
+from t2s.data.augment import ViewAugmentation
+from t2s.data.dataset import WindowDataset
+from t2s.data.features import PARTIAL_SUFFIX, Encoders, build_features, load_features, open_features
 from t2s.envs.suites import get_task
 from t2s.models.encoders import LanguageEncoder, VisionEncoder
 
@@ -45,6 +48,76 @@ def test_cache_holds_every_frame_encoded_and_the_benchmark_instruction(built):
     assert features.instruction == task.language  # the benchmark's wording (LIBERO conditions on it)
     np.testing.assert_allclose(features.language, LanguageEncoder().encode([task.language])[0], atol=1e-6)
     assert (features.suite, features.task_id, features.render_profile) == (SMALL_SUITE, SMALL_TASK, "fast")
+
+
+def test_libero_augmentation_shifts_by_at_most_two_pixels_and_is_fixed_by_its_generator():
+    images = np.random.default_rng(0).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    shift_only = ViewAugmentation(brightness=0, contrast=0, saturation=0, hue=0)
+    shifted = shift_only(images, np.random.default_rng(1))
+    for image, out in zip(images, shifted):  # LIBERO's TranslationAug: replicate-pad 2 px, crop back
+        padded = np.pad(image, ((2, 2), (2, 2), (0, 0)), mode="edge")
+        assert any(np.array_equal(out, padded[t : t + 32, x : x + 32]) for t in range(5) for x in range(5))
+    assert not np.array_equal(shifted, images)
+    nothing = ViewAugmentation(translation=0, brightness=0, contrast=0, saturation=0, hue=0)
+    np.testing.assert_array_equal(nothing(images, np.random.default_rng(1)), images)
+    full = ViewAugmentation()
+    first = full(images, np.random.default_rng(1))
+    assert first.dtype == np.uint8 and first.shape == images.shape
+    np.testing.assert_array_equal(first, full(images, np.random.default_rng(1)))
+    assert not np.array_equal(first, full(images, np.random.default_rng(2)))
+    assert np.abs(first.astype(int) - shifted).mean() > 5  # the colours moved, not only the pixels
+
+
+@pytest.fixture(scope="module")
+def built_views(small_demos: Path, tmp_path_factory) -> tuple[Path, Path]:
+    cache = tmp_path_factory.mktemp("cache_views")
+    build_features(small_demos, cache, Encoders(views=2))
+    return small_demos, cache
+
+
+def test_augmented_views_are_cached_beside_the_clean_frames_under_their_own_key(built, built_views):
+    data, cache = built_views
+    [clean] = load_features(*built)
+    [features] = load_features(data, cache, views=2)
+    assert features.path.name != clean.path.name and features.num_views == 2 and clean.num_views == 0
+    np.testing.assert_array_equal(features.agentview, clean.agentview)
+    [file] = data.glob("*_demo.hdf5")
+    with DemoFile(file) as f:
+        first = f.read(0)
+    vision, n = VisionEncoder(form="pooled", image_size=SMALL_SIZE), first.num_samples
+    for c, (cam, key) in enumerate((("agentview", "agentview_rgb"), ("eye_in_hand", "eye_in_hand_rgb"))):
+        views = features.views[cam]
+        assert views.shape == (2, len(clean.agentview), 1280) and views.dtype == np.float16
+        for v in range(2):  # view v of demo i is the encoding of augmentation rng([i, camera, v])
+            augmented = ViewAugmentation()(first.obs[key], np.random.default_rng([0, c, v]))
+            np.testing.assert_allclose(views[v, :n], vision.encode(augmented), rtol=2e-3, atol=2e-3)
+        assert np.abs(views[0] - getattr(clean, cam)).mean() > 0.01
+        assert np.abs(views[0] - views[1]).mean() > 0.01
+    with pytest.raises(T2SError, match="2 augmented views.*t2s features build --data .* --views 2"):
+        load_features(data, built[1], views=2)
+
+
+def test_training_windows_draw_each_sample_from_one_view_or_the_clean_frames(built, built_views):
+    [features] = load_features(built_views[0], built_views[1], views=2)
+    data = WindowDataset({0: features}, 2, 1, views=2)
+    rows = np.arange(3)
+    batch = data.gather(rows, views=np.array([0, 1, 2]))
+    steps = data.index[rows, 1]
+    np.testing.assert_array_equal(batch["agentview"][0, 0].numpy(), features.agentview[steps[0]].astype(np.float32))
+    for i, v in ((1, 0), (2, 1)):
+        np.testing.assert_array_equal(batch["eye_in_hand"][i, 1].numpy(),
+                                      features.views["eye_in_hand"][v, steps[i] + 1].astype(np.float32))
+    drawn = [b["agentview"][:, 0] for b in data.batches(8, np.random.default_rng(0))]
+    clean_rows = {tuple(r) for r in np.asarray(features.agentview, np.float32)[:, :4]}
+    picked = [tuple(r) in clean_rows for r in torch.cat(drawn)[:, :4].numpy()]
+    assert 0 < sum(picked) < len(picked), "views were never drawn, or always"
+    # without views no draw is made, so the batch order is what it was before views existed
+    [plain] = load_features(*built)
+    order = np.random.default_rng(0).permutation(len(data))[:8]
+    first = next(WindowDataset({0: plain}, 2, 1).batches(8, np.random.default_rng(0)))
+    np.testing.assert_array_equal(first["step"].numpy(), data.index[order, 1])
+    with pytest.raises(T2SError, match="3 augmented views.*has 2.*--views 3"):
+        WindowDataset({0: features}, 2, 1, views=3)
 
 
 def test_complete_cache_is_kept_and_a_changed_file_is_never_read_stale(built, tmp_path: Path):

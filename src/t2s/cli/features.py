@@ -14,10 +14,12 @@ console = Console()
 
 DATA = typer.Option(..., "--data", "-d", help="A *_demo.hdf5 file or a directory of them.")
 VISION = typer.Option("pooled", "--vision", help="Vision feature form: pooled (1280) or map (16x1280).")
+VIEWS = typer.Option(0, "--views", min=0, help="Augmented views of every frame besides the clean one "
+                     "(LIBERO's shift and colour jitter; read by training with --set train.feature_views=N).")
 
 
 @app.command()
-def build(data: Path = DATA, vision: str = VISION,
+def build(data: Path = DATA, vision: str = VISION, views: int = VIEWS,
           batch_size: int = typer.Option(64, "--batch-size", help="Images per encoder call.")) -> None:
     """Encode every frame of every demo into <data dir>/features, where training reads them
     (resumable; complete caches are kept)."""
@@ -32,7 +34,8 @@ def build(data: Path = DATA, vision: str = VISION,
         return bars[-1].update
 
     start = time.perf_counter()
-    results = build_features(data, encoders=Encoders(vision_form=vision, batch_size=batch_size), progress=progress)
+    encoders = Encoders(vision_form=vision, batch_size=batch_size, views=views)
+    results = build_features(data, encoders=encoders, progress=progress)
     for bar in bars:
         bar.close()
     built = sum(now for _, now in results)
@@ -41,11 +44,11 @@ def build(data: Path = DATA, vision: str = VISION,
 
 
 @app.command()
-def info(data: Path = DATA, vision: str = VISION) -> None:
+def info(data: Path = DATA, vision: str = VISION, views: int = VIEWS) -> None:
     """Show the cached features of a dataset (an error names any file still to build)."""
     from t2s.data.features import load_features
 
-    print_table(load_features(data, vision_form=vision), "")
+    print_table(load_features(data, vision_form=vision, views=views), "")
 
 
 def print_table(features, caption: str) -> None:
@@ -53,8 +56,9 @@ def print_table(features, caption: str) -> None:
 
     rows = describe(features)
     table = Table(caption=caption)
-    for column in ("task", "demos", "steps", "feature", "MB"):
+    for column in ("task", "demos", "steps", "feature", "views", "MB"):
         table.add_column(column, justify="left" if column == "task" else "right")
     for row in rows:
-        table.add_row(row["task"], str(row["demos"]), str(row["steps"]), row["feature"], f"{row['MB']:.1f}")
+        table.add_row(row["task"], str(row["demos"]), str(row["steps"]), row["feature"], str(row["views"]),
+                      f"{row['MB']:.1f}")
     console.print(table)

@@ -62,7 +62,7 @@ def reproduce(
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
         make_demos(suite, order, recipe, data)
     with stages("2/4 features"):
-        print_table(make_features(data), "")
+        print_table(make_features(data, config.train.feature_views), "")
     with stages(f"3/4 {algo} run in {out}"):
         request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
         results = LifelongRun.start_or_continue(request, progress_events()).run()

@@ -83,7 +83,8 @@ def sweep(
     spec = open_sweep(out, spec)
     for suite in spec.suites:
         console.rule(f"{suite}: demos and features in {spec.data[suite]}")
-        prepare_suite(suite, task_order(suite, tasks, "default", 0), recipe, Path(spec.data[suite]))
+        prepare_suite(suite, task_order(suite, tasks, "default", 0), recipe, Path(spec.data[suite]),
+                      config.train.feature_views)
     cells = spec.cells()
     console.rule(f"{len(cells)} cells in {out}")
 

@@ -14,6 +14,8 @@ encoder or a task's new wording can never be read stale (it simply has another k
         proprio.npy         (steps, 9) float32: joint_states 7 + gripper_states 2
         actions.npy         (steps, 7) float32
         language.npy        (384,) float32: the instruction's embedding
+        agentview_views.npy   (views, steps, *feature shape) float16: augmented views of each
+        eye_in_hand_views.npy frame (``--views N``; absent when N is 0), see ``t2s.data.augment``
 
 All demos of a file are concatenated; ``meta["lengths"]`` splits them. The cache of one
 file is built under ``<name>.partial`` and renamed into place when complete, so a
@@ -31,7 +33,7 @@ import functools
 import json
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from hashlib import sha256
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,7 @@ import numpy as np
 
 import t2s
 from t2s import T2SError
+from t2s.data.augment import ViewAugmentation
 from t2s.data.hdf5 import DemoFile, FileMeta, find_demo_files
 from t2s.files import atomic_path, directory_lock, file_sha256, write_text
 
@@ -61,6 +64,12 @@ class TaskFeatures:
     proprio: np.ndarray
     actions: np.ndarray
     language: np.ndarray
+    views: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (views, steps, ...)
+
+    @property
+    def num_views(self) -> int:
+        """Augmented views per frame (0: the clean frame only)."""
+        return self.meta.get("views", 0)
 
     @property
     def instruction(self) -> str:
@@ -97,6 +106,11 @@ class Encoders:
 
     vision_form: str = "pooled"
     batch_size: int = 64
+    views: int = 0  # augmented views of every frame, besides the clean one
+
+    @property
+    def augmentation(self) -> ViewAugmentation | None:
+        return ViewAugmentation() if self.views else None
 
     def vision(self, image_size: int):
         from t2s.models.encoders import VisionEncoder
@@ -116,9 +130,18 @@ def default_cache_dir(data: Path) -> Path:
     return (data if data.is_dir() else data.parent) / CACHE_DIR_NAME
 
 
-def cache_key(file_hash: str, vision_identity: str, language_identity: str, instruction: str) -> str:
-    text = "\n".join([CACHE_FORMAT, file_hash, vision_identity, language_identity, instruction])
+def cache_key(file_hash: str, vision_identity: str, language_identity: str, instruction: str,
+              views_identity: str = "") -> str:
+    parts = [CACHE_FORMAT, file_hash, vision_identity, language_identity, instruction]
+    text = "\n".join(parts + ([views_identity] if views_identity else []))  # caches without views keep their key
     return sha256(text.encode()).hexdigest()[:16]
+
+
+def views_identity(views: int) -> str:
+    """The augmented views' part of a cache key ('' for none)."""
+    if views < 0:
+        raise T2SError(f"the number of augmented views must be 0 or more (got {views})")
+    return f"{views}views|{ViewAugmentation().identity}" if views else ""
 
 
 def task_instruction(meta: FileMeta, path: Path) -> tuple[str, str, int]:
@@ -160,51 +183,62 @@ def build_features(
             with DemoFile(file) as demos:
                 if vision is None or vision.image_size != demos.image_size[0]:
                     vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
-                target = cache_path(cache_dir, demos, vision.identity, language.identity)
+                target = cache_path(cache_dir, demos, vision.identity, language.identity, encoders.views)
                 if target.is_dir():
                     done.append((target, False))
                     continue
                 tick = progress(file.name, len(demos)) if progress else (lambda n=1: None)
-                _build_one(demos, target, vision, language, encoders.batch_size, tick)
+                _build_one(demos, target, vision, language, encoders, tick)
                 done.append((target, True))
     return done
 
 
-def cache_path(cache_dir: Path, demos: DemoFile, vision_identity: str, language_identity: str) -> Path:
-    """Where the cache of the demo file's current bytes, its task's instruction and these
-    encoders lives (built or not)."""
+def cache_path(cache_dir: Path, demos: DemoFile, vision_identity: str, language_identity: str,
+               views: int = 0) -> Path:
+    """Where the cache of the demo file's current bytes, its task's instruction, these
+    encoders and this many augmented views lives (built or not)."""
     instruction = task_instruction(demos.meta, demos.path)[0]
-    key = cache_key(file_sha256(demos.path), vision_identity, language_identity, instruction)
+    key = cache_key(file_sha256(demos.path), vision_identity, language_identity, instruction, views_identity(views))
     return cache_dir / f"{demos.path.stem.removesuffix('_demo')}-{key}"
 
 
-def _build_one(demos: DemoFile, target: Path, vision, language, batch_size: int, tick: Callable) -> None:
+def _build_one(demos: DemoFile, target: Path, vision, language, encoders: Encoders, tick: Callable) -> None:
     partial = target.with_name(target.name + PARTIAL_SUFFIX)
-    meta = _meta(demos, target, vision, language)
+    meta = _meta(demos, target, vision, language, encoders.views)
     start = _resume_point(partial, meta)
     total = sum(meta["lengths"])
-    shape = vision.output_shape
     mode = "r+" if start else "w+"
-    arrays = {cam: np.lib.format.open_memmap(partial / f"{cam}.npy", mode=mode, dtype=np.float16, shape=(total, *shape))
-              for cam in CAMERAS}
+
+    def open_array(name: str, *lead: int) -> np.ndarray:
+        shape = (*lead, total, *vision.output_shape)
+        return np.lib.format.open_memmap(partial / f"{name}.npy", mode=mode, dtype=np.float16, shape=shape)
+
+    arrays = {cam: open_array(cam) for cam in CAMERAS}
+    views = {cam: open_array(f"{cam}_views", encoders.views) for cam in CAMERAS} if encoders.views else {}
     offsets = np.concatenate([[0], np.cumsum(meta["lengths"])])
     for _ in range(start):
         tick(1)
     for i in range(start, len(demos)):
         demo = demos.read(i, keys=list(CAMERAS.values()))
-        for cam, key in CAMERAS.items():
-            arrays[cam][offsets[i] : offsets[i + 1]] = vision.encode(demo.obs[key], batch_size=batch_size)
+        steps = slice(offsets[i], offsets[i + 1])
+        for c, (cam, key) in enumerate(CAMERAS.items()):
+            arrays[cam][steps] = vision.encode(demo.obs[key], batch_size=encoders.batch_size)
             arrays[cam].flush()
+            for v in range(encoders.views):  # a view is a fixed function of (demo, camera, view): resumable
+                augmented = encoders.augmentation(demo.obs[key], np.random.default_rng([i, c, v]))
+                views[cam][v, steps] = vision.encode(augmented, batch_size=encoders.batch_size)
+            if cam in views:
+                views[cam].flush()
         write_text(partial / "progress.json", json.dumps({"key": meta["key"], "done": i + 1}))
         tick(1)
-    del arrays
+    del arrays, views
     _write_small_arrays(demos, partial, language.encode([meta["instruction"]])[0])
     write_text(partial / "meta.json", json.dumps(meta, indent=2) + "\n")
     (partial / "progress.json").unlink()
     partial.rename(target)
 
 
-def _meta(demos: DemoFile, target: Path, vision, language) -> dict[str, Any]:
+def _meta(demos: DemoFile, target: Path, vision, language, views: int) -> dict[str, Any]:
     instruction, suite, task_id = task_instruction(demos.meta, demos.path)
     return {
         "format": CACHE_FORMAT,
@@ -215,6 +249,8 @@ def _meta(demos: DemoFile, target: Path, vision, language) -> dict[str, Any]:
         "vision": vision.identity,
         "language": language.identity,
         "vision_form": vision.form,
+        "views": views,
+        "augmentation": views_identity(views) or None,
         "instruction": instruction,
         "file_instruction": demos.meta.language,
         "suite": suite,
@@ -251,22 +287,25 @@ def _write_small_arrays(demos: DemoFile, partial: Path, embedding: np.ndarray) -
 
 
 # -- reading ----------------------------------------------------------------------------
-def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = "pooled") -> list[TaskFeatures]:
+def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = "pooled",
+                  views: int = 0) -> list[TaskFeatures]:
     """The cached features of every demo file under ``data``, checked against the files.
 
-    A file without a complete cache for its current bytes and these encoders is an error
-    that says which command builds it.
+    A file without a complete cache for its current bytes, these encoders and ``views``
+    augmented views is an error that says which command builds it.
     """
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(data)
     out = []
     for file in find_demo_files(data):
         with DemoFile(file) as demos:
-            target = cache_path(cache_dir, demos, *_identities(vision_form, demos.image_size[0]))
+            target = cache_path(cache_dir, demos, *_identities(vision_form, demos.image_size[0]), views)
         if not (target / "meta.json").is_file():
+            options = (f" --vision {vision_form}" if vision_form != "pooled" else "")
+            options += f" --views {views}" if views else ""
             raise T2SError(
-                f"{file}: no feature cache for this file's current contents, its task's wording and the "
-                f"{vision_form} encoder in {cache_dir}; build it with `t2s features build --data {data}"
-                + (f" --vision {vision_form}`" if vision_form != "pooled" else "`")
+                f"{file}: no feature cache for this file's current contents, its task's wording, the "
+                f"{vision_form} encoder and {views} augmented views in {cache_dir}; build it with "
+                f"`t2s features build --data {data}{options}`"
             )
         out.append(open_features(target))
     return out
@@ -279,6 +318,7 @@ def open_features(path: Path) -> TaskFeatures:
         meta = json.loads((path / "meta.json").read_text())
         arrays = {name: np.load(path / f"{name}.npy", mmap_mode="r" if name in CAMERAS else None)
                   for name in (*CAMERAS, "proprio", "actions", "language")}
+        views = {cam: np.load(path / f"{cam}_views.npy", mmap_mode="r") for cam in CAMERAS} if meta.get("views") else {}
     except (OSError, ValueError) as err:
         raise T2SError(f"{path}: the feature cache is damaged ({err}); delete this directory and "
                        "run `t2s features build` again") from None
@@ -286,9 +326,10 @@ def open_features(path: Path) -> TaskFeatures:
         raise T2SError(f"{path}: not a {CACHE_FORMAT} feature cache; rebuild it with `t2s features build`")
     total = sum(meta["lengths"])
     bad = [f"{k} has {len(v)} rows" for k, v in arrays.items() if k != "language" and len(v) != total]
+    bad += [f"{cam}_views has shape {v.shape[:2]}" for cam, v in views.items() if v.shape[:2] != (meta["views"], total)]
     if bad:
         raise T2SError(f"{path}: the demos have {total} steps but {', '.join(bad)}; delete it and rebuild")
-    return TaskFeatures(path=path, meta=meta, **arrays)
+    return TaskFeatures(path=path, meta=meta, **arrays, views=views)
 
 
 @functools.lru_cache(maxsize=8)
@@ -302,6 +343,7 @@ def describe(features: Sequence[TaskFeatures]) -> list[dict[str, Any]]:
     """One summary row per cached task (for ``t2s features info``)."""
     return [
         {"task": f.path.name.rsplit("-", 1)[0], "demos": len(f.lengths), "steps": sum(f.lengths),
-         "feature": "x".join(map(str, f.agentview.shape[1:])), "MB": f.disk_bytes / 1e6, "path": str(f.path)}
+         "feature": "x".join(map(str, f.agentview.shape[1:])), "views": f.num_views, "MB": f.disk_bytes / 1e6,
+         "path": str(f.path)}
         for f in features
     ]

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from t2s.data.features import TaskFeatures, build_features, open_features
+from t2s.data.features import Encoders, TaskFeatures, build_features, open_features
 from t2s.data.generate import DatasetSpec, GenerateRequest, generate
 
 
@@ -34,12 +34,14 @@ def make_demos(suite: str, task_ids: list[int], recipe: DataRecipe, data: Path) 
     generate(GenerateRequest(suite, task_ids, recipe.demos_per_task, data, spec, workers=recipe.workers))
 
 
-def make_features(data: Path) -> list[TaskFeatures]:
-    """Build what the demos' feature cache lacks; every demo file's features."""
-    return [open_features(path) for path, _ in build_features(data)]
+def make_features(data: Path, views: int = 0) -> list[TaskFeatures]:
+    """Build what the demos' feature cache lacks (with ``views`` augmented views of every
+    frame: ``train.feature_views``); every demo file's features."""
+    return [open_features(path) for path, _ in build_features(data, encoders=Encoders(views=views))]
 
 
-def prepare_suite(suite: str, task_ids: list[int], recipe: DataRecipe, data: Path) -> list[TaskFeatures]:
+def prepare_suite(suite: str, task_ids: list[int], recipe: DataRecipe, data: Path,
+                  views: int = 0) -> list[TaskFeatures]:
     """Demos, then features: all a run on these tasks reads."""
     make_demos(suite, task_ids, recipe, data)
-    return make_features(data)
+    return make_features(data, views)

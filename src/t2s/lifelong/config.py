@@ -32,6 +32,10 @@ class TrainConfig:
     # the frozen features of a rollout never equal a demo's exactly.
     feature_noise: float = 0.0
     proprio_noise: float = 0.0
+    # LIBERO's image augmentation (shift and colour jitter), cached: each sample's cameras come
+    # from one of this many augmented views of its frames, or from the clean ones, drawn
+    # uniformly; the cache must hold them (`t2s features build --views N`). 0: clean frames only.
+    feature_views: int = 0
 
 
 LIBERO_INIT_STATES = 50  # evaluation init states per task, in every suite

@@ -90,9 +90,10 @@ def checkpoint_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.pt"
 
 
-def find_task_features(data: Path, suite: str, task_id: int, vision_form: str) -> TaskFeatures:
+def find_task_features(data: Path, suite: str, task_id: int, vision_form: str, views: int = 0) -> TaskFeatures:
     """The cached features of (suite, task) among the demo files under ``data``."""
-    found = [f for f in load_features(data, vision_form=vision_form) if (f.suite, f.task_id) == (suite, task_id)]
+    found = [f for f in load_features(data, vision_form=vision_form, views=views)
+             if (f.suite, f.task_id) == (suite, task_id)]
     if not found:
         raise T2SError(f"{data} holds no demos of {suite} task {task_id}; generate them with "
                        f"`t2s demos generate --suite {suite} --tasks {task_id} --out {data}`")
@@ -267,7 +268,8 @@ class LifelongRun:
             algo.policy.fit_proprio_normalisation(np.concatenate([self.features[t].proprio for t in stage.trains]))
         for t in stage.trains:
             algo.start_task(t, self.features[t])
-        data = WindowDataset({t: self.features[t] for t in stage.trains}, config.policy.history, config.policy.chunk)
+        data = WindowDataset({t: self.features[t] for t in stage.trains}, config.policy.history, config.policy.chunk,
+                             views=config.train.feature_views)
         when = eval_epochs(config) if evaluate and len(stage.trains) == 1 else set()
         best: list[tuple[float, dict]] = []  # LIBERO's rule: the strictly best evaluation's weights
 
@@ -376,7 +378,8 @@ def request_differences(req: RunRequest, results: RunResults) -> list[str]:
 
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
-    features = {k: find_task_features(data, suite, t, config.policy.visual) for k, t in enumerate(task_ids)}
+    features = {k: find_task_features(data, suite, t, config.policy.visual, config.train.feature_views)
+                for k, t in enumerate(task_ids)}
     profiles = {f.render_profile for f in features.values()}
     if len(profiles) > 1:
         raise T2SError(f"the demos of these tasks were rendered with different profiles {sorted(profiles)}; "

@@ -66,7 +66,7 @@ class ExperienceReplay(Sequential):
         """While task k trains: replay batches from every memory, input noise applied, endlessly."""
         memory = WindowDataset(
             {t: self.features[t] for t in self.kept}, self.config.policy.history, self.config.policy.chunk,
-            index=np.concatenate([self.kept[t] for t in sorted(self.kept)]),
+            index=np.concatenate([self.kept[t] for t in sorted(self.kept)]), views=self.config.train.feature_views,
         )
         # Task k's replay stream: a resumed run (which retrains task k from its start) repeats it.
         rng = stream_rng(self.config.seed, "er.replay", k)
