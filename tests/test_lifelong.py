@@ -16,7 +16,7 @@ import torch
 
 from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 from t2s import T2SError
-from t2s.data.features import build_features
+from t2s.data.features import Encoders, build_features
 from t2s.data.generate import DatasetSpec
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
@@ -113,6 +113,18 @@ def _configured(request: RunRequest, **sections: dict) -> RunRequest:
 
 def _stage(e) -> tuple[int, int | None, int]:
     return e.after_task, e.epoch, e.task
+
+
+def test_a_run_on_augmented_views_needs_them_built_then_trains_and_replays_from_them(data: Path, tmp_path: Path):
+    plain = _request(data, tmp_path / "plain", "er")
+    request = _configured(replace(plain, out=tmp_path / "views"), train={"feature_views": 2})
+    with pytest.raises(T2SError, match="2 augmented views.*t2s features build --data .* --views 2"):
+        start_run(request)
+    build_features(data, encoders=Encoders(views=2))
+    results, without = start_run(request), start_run(plain)
+    assert results.finished_tasks == 2 and RunResults.load(request.out).config["train"]["feature_views"] == 2
+    for task in (0, 1):  # the same seed and batches, other inputs (task 1 also replays task 0's views)
+        assert results.train[task][0]["loss"] != without.train[task][0]["loss"]
 
 
 def test_t2s_copies_the_evaluations_its_invariant_makes_identical(data: Path, tmp_path: Path):
