@@ -106,11 +106,7 @@ class Encoders:
 
     vision_form: str = "pooled"
     batch_size: int = 64
-    views: int = 0  # augmented views of every frame, besides the clean one
-
-    @property
-    def augmentation(self) -> ViewAugmentation | None:
-        return ViewAugmentation() if self.views else None
+    views: int = 0  # augmented views of every frame, besides the clean one (``ViewAugmentation``)
 
     def vision(self, image_size: int):
         from t2s.models.encoders import VisionEncoder
@@ -216,6 +212,7 @@ def _build_one(demos: DemoFile, target: Path, vision, language, encoders: Encode
     arrays = {cam: open_array(cam) for cam in CAMERAS}
     views = {cam: open_array(f"{cam}_views", encoders.views) for cam in CAMERAS} if encoders.views else {}
     offsets = np.concatenate([[0], np.cumsum(meta["lengths"])])
+    augment = ViewAugmentation()
     for _ in range(start):
         tick(1)
     for i in range(start, len(demos)):
@@ -225,7 +222,7 @@ def _build_one(demos: DemoFile, target: Path, vision, language, encoders: Encode
             arrays[cam][steps] = vision.encode(demo.obs[key], batch_size=encoders.batch_size)
             arrays[cam].flush()
             for v in range(encoders.views):  # a view is a fixed function of (demo, camera, view): resumable
-                augmented = encoders.augmentation(demo.obs[key], np.random.default_rng([i, c, v]))
+                augmented = augment(demo.obs[key], np.random.default_rng([i, c, v]))
                 views[cam][v, steps] = vision.encode(augmented, batch_size=encoders.batch_size)
             if cam in views:
                 views[cam].flush()
