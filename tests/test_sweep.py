@@ -170,3 +170,16 @@ def test_pool_settings_make_another_t2s_run_but_not_another_twin_run():
     softmax = base.with_overrides(policy={"normalisation": "softmax"})  # softmax keys are unit whatever key_std
     assert softmax.differences(softmax.with_overrides(policy={"key_std": 0.3})) == []
     assert set(POOL_ONLY) <= {f for f in base.policy.in_effect()}
+
+
+def test_status_piped_to_a_log_is_the_whole_table_uncut(capsys):
+    from t2s.cli.sweep import print_status
+    from t2s.lifelong.sweep import Cell, CellStatus
+
+    reason = "PackNet's prune must be in [0, 1], not 2: rerun with --grid prune=0.75"
+    statuses = [CellStatus(Cell("libero_spatial", "m2distill", 2, {"policy": 0.1}, task=9), "running", 0, 1),
+                CellStatus(Cell("libero_spatial", "packnet", 2, {"prune": 2}), "failed", reason=reason)]
+    print_status(statuses)  # captured: not a terminal, as in `t2s sweep status DIR > log`
+    text = capsys.readouterr().out
+    assert all(s.cell.name in text for s in statuses)
+    assert "│ running " in text and "│ failed " in text and reason in text
