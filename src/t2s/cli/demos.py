@@ -6,16 +6,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 
 from t2s import T2SError
+from t2s.cli.console import console
 
 if TYPE_CHECKING:
     from t2s.data.hdf5 import DemoFile
 
 app = typer.Typer(help="Generate and inspect LIBERO-format demonstration datasets.", no_args_is_help=True)
-console = Console()
 
 
 @app.command()

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from t2s.cli.console import console, print_table
+
 app = typer.Typer(help="LIBERO environments: check this machine's set-up.", no_args_is_help=True)
-console = Console()
 
 
 @app.command()
@@ -39,5 +39,5 @@ def check(
     for r in report.suites:
         table.add_row(r.suite, str(r.task_id), f"{r.build_s:.1f}", f"{r.steps_per_s:.1f}",
                       f"{r.steps_per_s_cameras:.1f}")
-    console.print(table)
+    print_table(table)
     console.print("[green]all environments built, rendered non-blank frames and stepped.[/]")

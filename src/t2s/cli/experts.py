@@ -5,13 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
+from t2s.cli.console import console
 
 app = typer.Typer(help="Scripted experts: run and measure them.", no_args_is_help=True)
-console = Console()
 
 
 @app.command()

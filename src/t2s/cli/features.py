@@ -6,11 +6,11 @@ import time
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from t2s.cli.console import print_table
+
 app = typer.Typer(help="Frozen-encoder features of every demo frame, computed once.", no_args_is_help=True)
-console = Console()
 
 DATA = typer.Option(..., "--data", "-d", help="A *_demo.hdf5 file or a directory of them.")
 VISION = typer.Option("pooled", "--vision", help="Vision feature form: pooled (1280) or map (16x1280).")
@@ -39,8 +39,8 @@ def build(data: Path = DATA, vision: str = VISION, views: int = VIEWS,
     for bar in bars:
         bar.close()
     built = sum(now for _, now in results)
-    print_table([open_features(path) for path, _ in results], f"{built} built, {len(results) - built} already cached "
-           f"in {time.perf_counter() - start:.0f} s")
+    print_features([open_features(path) for path, _ in results],
+                   f"{built} built, {len(results) - built} already cached in {time.perf_counter() - start:.0f} s")
 
 
 @app.command()
@@ -48,10 +48,10 @@ def info(data: Path = DATA, vision: str = VISION, views: int = VIEWS) -> None:
     """Show the cached features of a dataset (an error names any file still to build)."""
     from t2s.data.features import load_features
 
-    print_table(load_features(data, vision_form=vision, views=views), "")
+    print_features(load_features(data, vision_form=vision, views=views), "")
 
 
-def print_table(features, caption: str) -> None:
+def print_features(features, caption: str) -> None:
     from t2s.data.features import describe
 
     rows = describe(features)
@@ -61,4 +61,4 @@ def print_table(features, caption: str) -> None:
     for row in rows:
         table.add_row(row["task"], str(row["demos"]), str(row["steps"]), row["feature"], str(row["views"]),
                       f"{row['MB']:.1f}")
-    console.print(table)
+    print_table(table)

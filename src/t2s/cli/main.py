@@ -15,6 +15,7 @@ from rich.table import Table
 
 from t2s import T2SError
 from t2s.cli import demos, envs, experts, features, metrics, report, reproduce, run, sweep, train
+from t2s.cli.console import print_table
 
 app = typer.Typer(
     help="T2S: lifelong robot imitation learning on LIBERO.",
@@ -33,8 +34,6 @@ app.command("run")(run.run)
 app.command("report")(report.report)
 app.command("reproduce")(reproduce.reproduce)
 
-console = Console()
-
 
 @app.command()
 def tasks(suite: str = typer.Option(None, "--suite", "-s", help="Only this suite.")) -> None:
@@ -49,7 +48,7 @@ def tasks(suite: str = typer.Option(None, "--suite", "-s", help="Only this suite
         table.add_column("instruction")
         for task in list_tasks(name):
             table.add_row(str(task.task_id), task.name, task.language)
-        console.print(table)
+        print_table(table)
 
 
 def check_overrides(argv: list[str]) -> None:

@@ -6,10 +6,9 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-console = Console()
+from t2s.cli.console import print_table
 
 
 def _pct(value: float | None) -> str:
@@ -35,4 +34,4 @@ def metrics(
         table.add_row(str(row.task + 1), _pct(row.fwt), _pct(row.nbt), _pct(row.auc))  # counted from 1, as every table
     table.add_row("[bold]all[/]", f"[bold]{_pct(result.fwt)}[/]", f"[bold]{_pct(result.nbt)}[/]",
                   f"[bold]{_pct(result.auc)}[/]")
-    console.print(table)
+    print_table(table)

@@ -14,14 +14,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from t2s.cli.console import console, print_table
 from t2s.cli.run import print_summary, progress_events
 from t2s.cli.settings import parse_algo_options, run_config
 from t2s.envs.suites import task_order
-
-console = Console()
 
 
 def reproduce(
@@ -92,4 +90,4 @@ class _Stages:
         table.add_column("time", justify="right")
         for title, seconds in [*self.seconds.items(), ("total", sum(self.seconds.values()))]:
             table.add_row(title, f"{seconds / 60:.1f} min")
-        console.print(table)
+        print_table(table)

@@ -5,13 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
+from t2s.cli.console import console, print_table
 from t2s.cli.settings import parse_algo_options, run_config
-
-console = Console()
 
 
 def run(
@@ -93,7 +91,7 @@ def print_summary(results, out: Path) -> None:
         table.add_column(f"task {j + 1}", justify="right")
     for i, row in enumerate(matrix):
         table.add_row(str(i + 1), *("" if v is None else f"{100 * v:.0f}" for v in row))
-    console.print(table)
+    print_table(table)
     console.print(results.cost_note())
     if results.joint:
         console.print(f"mean success {100 * results.final_success():.1f}% (multitask: no transfer metrics); "

@@ -5,12 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from t2s import T2SError
+from t2s.cli.console import console, print_table
 
-console = Console()
 app = typer.Typer(help="A grid of lifelong runs (suites × algorithms × seeds × options), resumable.")
 
 
@@ -123,16 +122,9 @@ def print_status(statuses) -> None:
     for s in statuses:
         table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", str(s.evaluations),
                       f"{s.hours:.1f}" if s.tasks else "", s.reason)
-    if not console.is_terminal:  # a log or a pipe (80 columns to rich) gets the whole table, uncut:
-        console.width = max(console.width, _natural_width(table))  # a cell's name is its directory
-    console.print(table)
+    print_table(table)
     counts = {state: sum(s.state == state for s in statuses)
               for state in ("done", "running", "failed", "mismatched", "partial", "pending")}
     hours = sum(s.hours for s in statuses)
     console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n)
                   + f"; {hours:.1f} cell-hours stored so far (training and rolled-out evaluations)")
-
-
-def _natural_width(table: Table) -> int:
-    """The width ``table`` takes when nothing in it is cut or wrapped."""
-    return console.measure(table, options=console.options.update_width(10_000)).maximum
