@@ -1,7 +1,8 @@
 """The one console every command prints to, and tables that reach a log whole.
 
 rich lays out for 80 columns when stdout is not a terminal, so a table piped to a file or
-read from a background job's log had its cells cut ("runni…") and its titles wrapped.
+read from a background job's log had its cells cut ("runni…"). A title longer than the
+table still wraps to the table's width.
 """
 
 from __future__ import annotations
