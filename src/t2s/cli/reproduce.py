@@ -44,7 +44,7 @@ def reproduce(
     video: bool = typer.Option(False, "--video", help="Record one MP4 per evaluation episode under RUN/videos."),
 ) -> None:
     """Demos → features → lifelong run → report, for one suite and algorithm."""
-    from t2s.cli.features import print_table
+    from t2s.cli.features import print_features
     from t2s.data.prepare import DataRecipe, make_demos, make_features
     from t2s.envs.suites import check_suite
     from t2s.lifelong.runner import LifelongRun, RunRequest
@@ -60,7 +60,7 @@ def reproduce(
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
         make_demos(suite, order, recipe, data)
     with stages("2/4 features"):
-        print_table(make_features(data, config.train.feature_views), "")
+        print_features(make_features(data, config.train.feature_views), "")
     with stages(f"3/4 {algo} run in {out}"):
         request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
         results = LifelongRun.start_or_continue(request, progress_events()).run()
