@@ -10,7 +10,7 @@ import pytest
 from t2s import T2SError
 from t2s.lifelong.results import Evaluation, RunResults
 from t2s.report import write_report
-from t2s.report.plots import stage_losses
+from t2s.report.plots import stage_ends, stage_losses
 
 
 def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], tokens: bool = False,
@@ -78,6 +78,17 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     assert stage_losses(RunResults.load(runs[0])) == {"1": [0.1], "2": [0.1]}  # one loss curve a task
     curves = mpimg.imread(next(p for p in pngs if p.name.endswith("_curves.png")))
     assert curves.shape[1] > 1.5 * curves.shape[0]  # success and loss side by side
+
+
+def test_a_stage_that_trains_on_after_its_last_evaluation_ends_where_the_matrix_says(tmp_path: Path):
+    """PackNet retrains after pruning: its stage's end is the diagonal, epochs after the curve."""
+    run = RunResults.load(_run(tmp_path, "packnet", "packnet", 0, [[0.8], [0.8, 0.9]]))
+    run.train[1] += [{"epoch": 2, "loss": 0.05, "seconds": 60.0, "samples": 100}]  # task 2 retrained one epoch
+    assert [e.epoch for e in run.curve(1)] == [1]
+    assert stage_ends(run) == {0: (1, 80.0), 1: (2, 90.0)}
+    joint = RunResults.load(_run(tmp_path, "multitask", "multitask", 0, [[0.8], [0.8, 0.9]]))
+    joint.joint, joint.stages = True, [[0, 1]]
+    assert stage_ends(joint) == {}  # a joint stage's curve is not one task's
 
 
 def test_report_states_the_no_forgetting_audit_and_flags_a_failed_one(tmp_path: Path):

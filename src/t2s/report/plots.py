@@ -50,25 +50,40 @@ def stage_losses(run: RunResults) -> dict[str, list[float]]:
     return {label: [epoch["loss"] for epoch in stage] for label, stage in zip(labels, run.train) if stage}
 
 
+def stage_ends(run: RunResults) -> dict[int, tuple[int, float]]:
+    """Task k → (epochs its stage trained, its success in the matrix's diagonal in %): the weights
+    a one-task stage ended with, which differ from its last in-training evaluation's where the
+    stage trained on after it (PackNet's retraining after pruning)."""
+    matrix, losses = run.matrix(), stage_losses(run)
+    return {k: (len(losses[str(k + 1)]), 100 * matrix[k][k]) for k in range(run.finished_tasks)
+            if str(k + 1) in losses and matrix[k][k] is not None}
+
+
 def learning_curves(run: RunResults, path: Path) -> Path | None:
-    """Left: the current task's success at each in-training evaluation, one line per task.
+    """Left: the current task's success at each in-training evaluation, one line per task, and a
+    star at the end of its stage (the diagonal of the success matrix).
     Right: each stage's training loss per epoch (log scale), where a task that fits worse in a
     lifelong run than alone shows. None when the run has neither (nothing trained yet)."""
     curves = {k: curve for k in range(run.finished_tasks) if (curve := run.curve(k))}
     losses = stage_losses(run)
+    ends = stage_ends(run)
     if not curves and not losses:
         return None
     fig, axes = plt.subplots(1, 2 if curves else 1, figsize=(11 if curves else 5.5, 3.5), squeeze=False)
     if curves:
         ax = axes[0][0]
         for k, curve in curves.items():
-            ax.plot([e.epoch for e in curve], [100 * e.rate for e in curve], marker="o", label=f"task {k + 1}")
+            line, = ax.plot([e.epoch for e in curve], [100 * e.rate for e in curve], marker="o", label=f"task {k + 1}")
+            if k in ends:  # dotted from the last in-training evaluation to the stage's end
+                (epoch, rate), last = ends[k], curve[-1]
+                ax.plot([last.epoch, epoch], [100 * last.rate, rate], linestyle=":", color=line.get_color())
+                ax.plot(epoch, rate, marker="*", markersize=10, color=line.get_color())
         ax.set_xlabel("epoch")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("current-task success %")
         ax.set_ylim(-3, 103)
-        ax.set_title("learning the current task")
-        ax.legend(fontsize=7, ncol=2, loc="lower right")
+        ax.set_title("learning the current task (★ the stage's end)")
+        ax.legend(fontsize=7, ncol=2, loc="best")
     ax = axes[0][-1]
     for label, loss in losses.items():
         ax.plot(range(1, len(loss) + 1), loss, label=f"task {label}" if "–" not in label else f"tasks {label}")
