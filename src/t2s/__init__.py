@@ -1,6 +1,9 @@
 """t2s: Tokenized Skill Scaling for lifelong robot imitation learning on LIBERO."""
 
+from t2s.blas import pin_blas_kernels
+
 __version__ = "0.1.0"
+pin_blas_kernels()  # before numpy is first imported: the simulator's arithmetic, one path on every CPU
 
 
 class T2SError(Exception):

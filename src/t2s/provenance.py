@@ -8,6 +8,8 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
+from t2s.blas import blas_kernels
+
 #: Distributions whose versions change what t2s produces.
 TRACKED_PACKAGES = (
     "t2s",
@@ -47,11 +49,28 @@ def git_commit() -> str | None:
     return sha.stdout.strip() + ("-dirty" if dirty else "")
 
 
+@lru_cache(maxsize=1)
+def cpu_model() -> str:
+    """The processor's model name: torch's kernels, and numpy's where they are not pinned
+    (:mod:`t2s.blas`), take other floating-point paths on other processors, so a dataset or run
+    records which one made it."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def versions() -> dict[str, str | None]:
-    """Versions of the tracked packages, Python and the platform."""
+    """Versions of the tracked packages, Python, the platform, the processor and the BLAS kernels."""
     info: dict[str, str | None] = {name: _version(name) for name in TRACKED_PACKAGES}
     info["python"] = platform.python_version()
     info["platform"] = platform.platform()
+    info["cpu"] = cpu_model()
+    info["blas_kernels"] = blas_kernels()
     return info
 
 
