@@ -14,21 +14,28 @@ from __future__ import annotations
 
 import os
 import platform
+from functools import cache, lru_cache
 from pathlib import Path
 
 PINNED_KERNELS = "Haswell"
 _NEEDS = {"avx2", "fma"}
 
 
-def _cpu_flags() -> set[str]:
+@cache
+def cpuinfo(field: str) -> str | None:
+    """The first processor's ``field`` in /proc/cpuinfo ("flags", "model name"); None off Linux."""
     try:
         for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
             key, _, value = line.partition(":")
-            if key.strip() == "flags":
-                return set(value.split())
+            if key.strip() == field:
+                return value.strip()
     except OSError:
         pass
-    return set()
+    return None
+
+
+def _cpu_flags() -> set[str]:
+    return set((cpuinfo("flags") or "").split())
 
 
 def pin_blas_kernels() -> None:
@@ -40,8 +47,10 @@ def pin_blas_kernels() -> None:
         os.environ.setdefault("OPENBLAS_CORETYPE", PINNED_KERNELS)
 
 
+@lru_cache(maxsize=1)
 def blas_kernels() -> str | None:
-    """The kernel set numpy's OpenBLAS runs (e.g. "Haswell"), None if it cannot be read."""
+    """The kernel set numpy's OpenBLAS runs (e.g. "Haswell"), None if it cannot be read; fixed
+    once numpy has loaded it, hence read once."""
     import numpy  # noqa: F401  (loads the BLAS library threadpoolctl inspects)
     from threadpoolctl import threadpool_info
 

@@ -8,7 +8,7 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
-from t2s.blas import blas_kernels
+from t2s.blas import blas_kernels, cpuinfo
 
 #: Distributions whose versions change what t2s produces.
 TRACKED_PACKAGES = (
@@ -54,14 +54,7 @@ def cpu_model() -> str:
     """The processor's model name: torch's kernels, and numpy's where they are not pinned
     (:mod:`t2s.blas`), take other floating-point paths on other processors, so a dataset or run
     records which one made it."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return cpuinfo("model name") or platform.processor() or platform.machine()
 
 
 def versions() -> dict[str, str | None]:
