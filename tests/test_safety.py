@@ -15,7 +15,7 @@ import pytest
 
 from conftest import SMALL_SUITE, SMALL_TASK, HashEvaluator
 from t2s import T2SError
-from t2s.data.features import build_features
+from t2s.data.features import build_features, default_cache_dir
 from t2s.files import LOCK_FILE, directory_lock
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RESULTS_FILE
@@ -63,20 +63,27 @@ def test_a_held_directory_is_refused_naming_its_holder_and_a_killed_holders_lock
         assert f"pid {os.getpid()}" in (tmp_path / LOCK_FILE).read_text()
 
 
-def test_a_run_and_a_demo_generation_refuse_a_directory_another_process_writes(cli, data: Path, tmp_path: Path):
+def test_a_run_refuses_a_directory_another_process_writes(data: Path, tmp_path: Path):
     out = tmp_path / "run"
     run = LifelongRun.start(_request(data, out), evaluator=HashEvaluator())
     with held(out) as holder:
         with pytest.raises(T2SError, match=f"in use by pid {holder.pid}"):
             run.run()
         assert not (out / RESULTS_FILE).exists()  # refused before writing anything
-        demos = tmp_path / "demos"
-        with held(demos) as other:
-            refused = cli("demos", "generate", "--suite", SMALL_SUITE, "--tasks", str(SMALL_TASK), "-n", "1",
-                          "--out", str(demos))
-        assert refused.returncode == 2 and f"in use by pid {other.pid}" in refused.stderr
-        assert "Traceback" not in refused.stderr and not list(demos.glob("*.hdf5"))
     assert run.run().finished_tasks == 2  # the holder is gone
+
+
+def test_data_making_waits_for_a_held_directory_then_goes_on(data: Path):
+    """Two sweeps started together on one data directory: the second waits, then finds it made."""
+    cache = default_cache_dir(data)
+    with held(cache) as holder:
+        waiting = subprocess.Popen([sys.executable, "-m", "t2s.cli.main", "features", "build", "--data", str(data)],
+                                   stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+        line = waiting.stderr.readline()
+        assert f"waiting for {cache}, in use by pid {holder.pid}" in line
+        assert waiting.poll() is None  # still waiting while the holder lives
+    assert waiting.wait(timeout=300) == 0, waiting.stderr.read()
+    assert f"pid {waiting.pid}" in (cache / LOCK_FILE).read_text()
 
 
 def _fill(disk: Path) -> None:

@@ -21,6 +21,7 @@ import functools
 import hashlib
 import os
 import socket
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -72,13 +73,16 @@ def _write_error(target: Path, err: OSError) -> T2SError:
 
 
 @contextlib.contextmanager
-def directory_lock(directory: Path, job: str) -> Iterator[None]:
-    """Hold ``directory`` for this process while the block runs; refuse if another holds it.
+def directory_lock(directory: Path, job: str, wait: bool = False) -> Iterator[None]:
+    """Hold ``directory`` for this process while the block runs.
 
+    If another process holds it, refuse (a run: two writers of one run are a mistake) or, with
+    ``wait``, say so on stderr and wait for it (data making: the second job of two started
+    together on one data directory then finds the work done and goes on, as a sweep should).
     The lock is an ``flock`` on ``directory/.t2s.lock``, which the kernel releases when its
     holder exits however it exits, so the lock of a killed process is stale by construction
     and the next job simply takes it. The file names its holder (host, pid, job, since when)
-    for the error a second process gets.
+    for the message a second process gets.
     """
     directory = Path(directory)
     try:
@@ -91,8 +95,11 @@ def directory_lock(directory: Path, job: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
-            raise T2SError(f"{directory} is in use by {holder}; wait for it to finish (or stop it) "
-                           "before running another job on the same directory") from None
+            if not wait:
+                raise T2SError(f"{directory} is in use by {holder}; wait for it to finish (or stop it) "
+                               "before running another job on the same directory") from None
+            print(f"{job}: waiting for {directory}, in use by {holder}", file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
         os.ftruncate(fd, 0)
         since = time.strftime("%Y-%m-%d %H:%M:%S")
         os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} ({job}, since {since})\n".encode(), 0)

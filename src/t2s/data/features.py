@@ -174,7 +174,7 @@ def build_features(
     files = find_demo_files(data)
     vision, language = None, None
     done = []
-    with directory_lock(cache_dir, "t2s features build"):
+    with directory_lock(cache_dir, "t2s features build", wait=True):
         for file in files:
             with DemoFile(file) as demos:
                 if vision is None or vision.image_size != demos.image_size[0]:

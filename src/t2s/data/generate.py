@@ -284,7 +284,7 @@ def _executor(workers: int) -> Iterator[Callable[[Callable, Iterable], Iterator]
 def generate(req: GenerateRequest) -> GenerateReport:
     """Make (or resume, or extend) ``demos_per_task`` demos for every requested task."""
     _validate(req)
-    with directory_lock(req.out_dir, "t2s demos generate"):
+    with directory_lock(req.out_dir, "t2s demos generate", wait=True):
         _check_manifest(req)
         works = [_scan_task(get_task(req.suite, t), req) for t in req.task_ids]
         report = GenerateReport()
