@@ -9,6 +9,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+# Under pytest-xdist (-n 2 on 2 cores) each worker, and every process it starts, runs torch on
+# one thread: two workers of two threads each stall every parallel op the other descheduled.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import numpy as np
 import pytest
 import torch

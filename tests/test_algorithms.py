@@ -379,12 +379,12 @@ def test_m2distill_terms_vanish_at_the_teacher_and_grow_as_the_student_moves(dat
     algo = _m2distill(run)
     algo.policy.eval()  # no dropout: the student is exactly the teacher
     batch = _a_batch(run, 1)
-    assert float(_distillation(algo, batch, 1)) == 0.0
+    assert float(_distillation(algo, batch, 1).detach()) == 0.0
     with torch.no_grad():
         for p in algo.policy.agentview.parameters():
             p.add_(0.05 * torch.randn_like(p))
     moved = _distillation(algo, batch, 1)
-    assert float(moved) > 0
+    assert float(moved.detach()) > 0
     moved.backward()
     assert all(p.grad.abs().sum() > 0 for p in algo.policy.agentview.parameters())
     assert all(p.grad is None for p in algo.teacher.parameters())

@@ -21,7 +21,8 @@ from t2s.lifelong.results import RunResults
 DIAG_MEANINGS = {
     "final": "the evaluation after the task was finished, with the weights it ended with (eval.select)",
     "epoch1": "the evaluation after the task's first epoch: the T2S paper's FWT",
-    "libero": "the mean of the task's in-training evaluations, each after the best counted at the best: LIBERO's",
+    "libero": ("the mean of the task's in-training evaluations, every one after the best replaced by the best "
+               "(LIBERO keeps the best checkpoint): LIBERO's FWT"),
 }
 #: The T2S paper's claim, for the report to set beside ours.
 PAPER_TRAINABLE_TOKENS = 0.08
