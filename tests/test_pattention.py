@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 
@@ -293,6 +294,50 @@ def test_state_dict_restores_selections_exactly_and_training_continues_identical
         train(twin, 3, trainable_parameters(twin), steps=3)
     assert torch.equal(model.first.selection, restored.first.selection)
     assert torch.equal(model(probe, 3), restored(probe, 3))
+
+
+UNTRAINED = ("fresh_keys", "fresh_values", "projection", "task_embeddings")
+
+
+def test_a_checkpoint_holds_no_untrained_value_and_they_follow_from_the_seed_alone():
+    """The pool's unused tokens and the projection are most of a layer's bytes: they are drawn
+    from the layer's seed, whatever torch's global random state, and never stored."""
+    config = PattentionConfig(d_in=64, d_out=8, n_tokens=40, num_tasks=4, guidance="task_id")
+    torch.manual_seed(1)
+    layer = Pattention(config)
+    torch.manual_seed(2)
+    again, other = Pattention(config), Pattention(dataclasses.replace(config, seed=1))
+    for name in UNTRAINED:
+        assert torch.equal(getattr(layer, name), getattr(again, name))
+        assert not torch.equal(getattr(layer, name), getattr(other, name))
+    language = Pattention(dataclasses.replace(config, guidance="language"))
+    assert torch.equal(language.fresh_keys, layer.fresh_keys), "the guidance changed the pool"
+    layer.add_task(0)
+    stored = checkpoint(layer)
+    assert not set(UNTRAINED) & set(stored)
+    stored_bytes = sum(v.numel() * v.element_size() for v in stored.values() if torch.is_tensor(v))
+    pool_bytes = sum(getattr(layer, name).numel() * 4 for name in UNTRAINED)
+    assert stored_bytes < pool_bytes / 2  # one task's 10 tokens of 40, plus the selection buffers
+
+
+def test_a_checkpoint_from_before_the_pool_was_seeded_loads_the_pool_it_stored():
+    """Older checkpoints hold the untrained values (then drawn from torch's global state):
+    those are the run's, so they load, and the run continues as it would have."""
+    embeddings = task_embeddings(3, seed=6)
+    old = Pattention(PattentionConfig(d_in=8, d_out=4, n_tokens=24, num_tasks=3, mu=0.5))
+    with torch.no_grad():
+        for name in ("fresh_keys", "fresh_values", "projection"):
+            getattr(old, name).copy_(torch.randn_like(getattr(old, name)))
+    old.add_task(0, embeddings[0])
+    stored = checkpoint(old)
+    stored.update({name: getattr(old, name).clone() for name in ("fresh_keys", "fresh_values", "projection")})
+    today = Pattention(old.config)
+    today.load_state_dict(stored)
+    for name in ("fresh_keys", "fresh_values", "projection"):
+        assert torch.equal(getattr(today, name), getattr(old, name))
+    old.add_task(1, embeddings[1])
+    today.add_task(1, embeddings[1])
+    assert torch.equal(old.selection, today.selection)
 
 
 @pytest.mark.parametrize(

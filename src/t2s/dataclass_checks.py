@@ -44,7 +44,8 @@ def _choices(cls: type) -> dict[str, tuple[Any, ...]]:
 
 def check_choices(config: Any) -> None:
     """Every ``Literal``-typed field of the dataclass ``config`` holds one of its values."""
-    for name, allowed in _choices(type(config)).items():
+    cls: type = type(config)
+    for name, allowed in _choices(cls).items():
         value = getattr(config, name)
         if value not in allowed:
             raise T2SError(f"{type(config).__name__}.{name} must be one of {allowed}, got {value!r}")

@@ -26,6 +26,9 @@ stream                     draws                                       position
                            RNG in it
 ``packnet.retrain``        PackNet's retraining batches                task
 ``run.order``              ``--order shuffle`` (base: ``--order-seed``)
+``policy.pool``            a T2S layer's untrained values: its pool's  layer, in order of
+                           initial tokens, the language projection,    construction
+                           the task-id embeddings
 =========================  ==========================================  ==================
 
 Dataset streams (base: the dataset seed, ``--data-seed``) are part of a demo file's
@@ -42,7 +45,7 @@ import numpy as np
 
 RUN_STREAMS = (
     "train.torch", "train.batches", "eval.episode", "eval.sampling", "eval.episode_sampling",
-    "er.memory", "er.replay", "ewc.fisher", "packnet.retrain", "run.order",
+    "er.memory", "er.replay", "ewc.fisher", "packnet.retrain", "run.order", "policy.pool",
 )
 #: The second word of the DART noise generator's seed (apart from the placement's).
 _ACTION_NOISE_WORD = 0xDA27

@@ -40,9 +40,8 @@ def bench(
 
 def results_table(report: dict) -> Table:
     table = Table(title=f"{report['suite']} experts (seed {report['seed']})")
-    for name, justify in (("task", "right"), ("instruction", "left"), ("successes", "right"),
-                          ("rate", "right"), ("mean steps", "right")):
-        table.add_column(name, justify=justify)
+    for name in ("task", "instruction", "successes", "rate", "mean steps"):
+        table.add_column(name, justify="left" if name == "instruction" else "right")
     for t in report["tasks"]:
         table.add_row(str(t["task_id"]), t["language"], f"{t['successes']}/{t['episodes']}",
                       f"{t['success_rate']:.0%}", f"{t['mean_steps']:.0f}")

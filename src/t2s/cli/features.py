@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 
 from t2s.cli.console import print_table
+from t2s.data.features import VisualForm
 
 app = typer.Typer(help="Frozen-encoder features of every demo frame, computed once.", no_args_is_help=True)
 
@@ -19,7 +20,7 @@ VIEWS = typer.Option(0, "--views", min=0, help="Augmented views of every frame b
 
 
 @app.command()
-def build(data: Path = DATA, vision: str = VISION, views: int = VIEWS,
+def build(data: Path = DATA, vision: VisualForm = VISION, views: int = VIEWS,
           batch_size: int = typer.Option(64, "--batch-size", help="Images per encoder call.")) -> None:
     """Encode every frame of every demo into <data dir>/features, where training reads them
     (resumable; complete caches are kept)."""
@@ -44,7 +45,7 @@ def build(data: Path = DATA, vision: str = VISION, views: int = VIEWS,
 
 
 @app.command()
-def info(data: Path = DATA, vision: str = VISION, views: int = VIEWS) -> None:
+def info(data: Path = DATA, vision: VisualForm = VISION, views: int = VIEWS) -> None:
     """Show the cached features of a dataset (an error names any file still to build)."""
     from t2s.data.features import load_features
 

@@ -101,6 +101,7 @@ def print_summary(results, out: Path) -> None:
 
         for diag, m in metrics_by_diag(results).items():
             if m is not None:
-                nbt = "–" if m["nbt"] is None else f"{100 * m['nbt']:.1f}"
-                console.print(f"diagonal {diag:6s}  FWT {100 * m['fwt']:.1f}  NBT {nbt}  AUC {100 * m['auc']:.1f}")
+                nbt, fwt, auc = (f"{100 * v:.1f}" if (v := m[key]) is not None else "–"
+                                 for key in ("nbt", "fwt", "auc"))
+                console.print(f"diagonal {diag:6s}  FWT {fwt}  NBT {nbt}  AUC {auc}")
         console.print(f"results in {out / 'results.json'}")

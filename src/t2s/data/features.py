@@ -36,7 +36,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from hashlib import sha256
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -46,7 +46,12 @@ from t2s.data.augment import ViewAugmentation
 from t2s.data.hdf5 import DemoFile, FileMeta, find_demo_files
 from t2s.files import atomic_path, directory_lock, file_sha256, write_text
 
+if TYPE_CHECKING:
+    from t2s.models.encoders import LanguageEncoder, VisionEncoder
+
 CACHE_FORMAT = "t2s-features/1"
+#: What a frame's features are: the pooled 1280-d vector, or the 4×4 map of them (16×1280).
+VisualForm = Literal["pooled", "map"]
 CAMERAS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
 PROPRIO_KEYS = ("joint_states", "gripper_states")
 CACHE_DIR_NAME = "features"
@@ -104,7 +109,7 @@ class TaskFeatures:
 class Encoders:
     """The frozen encoders a cache is built with (built lazily: loading them takes seconds)."""
 
-    vision_form: str = "pooled"
+    vision_form: VisualForm = "pooled"
     batch_size: int = 64
     views: int = 0  # augmented views of every frame, besides the clean one (``ViewAugmentation``)
 
@@ -172,13 +177,15 @@ def build_features(
     """
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(data)
     files = find_demo_files(data)
-    vision, language = None, None
+    vision: VisionEncoder | None = None
+    language: LanguageEncoder | None = None
     done = []
     with directory_lock(cache_dir, "t2s features build", wait=True):
         for file in files:
             with DemoFile(file) as demos:
                 if vision is None or vision.image_size != demos.image_size[0]:
                     vision, language = encoders.vision(demos.image_size[0]), language or encoders.language()
+                assert language is not None  # set with the first vision encoder
                 target = cache_path(cache_dir, demos, vision.identity, language.identity, encoders.views)
                 if target.is_dir():
                     done.append((target, False))
@@ -205,7 +212,7 @@ def _build_one(demos: DemoFile, target: Path, vision, language, encoders: Encode
     total = sum(meta["lengths"])
     mode = "r+" if start else "w+"
 
-    def open_array(name: str, *lead: int) -> np.ndarray:
+    def open_array(name: str, *lead: int) -> np.memmap:
         shape = (*lead, total, *vision.output_shape)
         return np.lib.format.open_memmap(partial / f"{name}.npy", mode=mode, dtype=np.float16, shape=shape)
 
@@ -284,7 +291,7 @@ def _write_small_arrays(demos: DemoFile, partial: Path, embedding: np.ndarray) -
 
 
 # -- reading ----------------------------------------------------------------------------
-def load_features(data: Path, cache_dir: Path | None = None, vision_form: str = "pooled",
+def load_features(data: Path, cache_dir: Path | None = None, vision_form: VisualForm = "pooled",
                   views: int = 0) -> list[TaskFeatures]:
     """The cached features of every demo file under ``data``, checked against the files.
 
@@ -330,7 +337,7 @@ def open_features(path: Path) -> TaskFeatures:
 
 
 @functools.lru_cache(maxsize=8)
-def _identities(vision_form: str, image_size: int) -> tuple[str, str]:
+def _identities(vision_form: VisualForm, image_size: int) -> tuple[str, str]:
     """The encoders' identities (building them loads weights: once per process)."""
     encoders = Encoders(vision_form=vision_form)
     return encoders.vision(image_size).identity, encoders.language().identity

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import json
 import multiprocessing
-import re
 import shutil
 import time
 from collections import Counter
@@ -137,7 +136,7 @@ def _scan_task(task: TaskSpec, req: GenerateRequest) -> _TaskWork:
             work.done, work.tried = len(f), int(f.meta.extras.get("t2s_attempts", len(f)))
     work.next_attempt = work.tried
     for path in sorted(work.partial.glob("attempt_*.npz")):
-        k = int(re.search(r"(\d+)", path.stem).group(1))
+        k = int(path.stem.removeprefix("attempt_"))
         if k < work.tried:
             continue
         with np.load(path) as rec:

@@ -201,7 +201,7 @@ class DemoFile:
         return {"path": self.path}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["path"])
+        DemoFile.__init__(self, state["path"])
 
     # -- public -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -307,7 +307,7 @@ class DemoFile:
         names = [k for k in data if _DEMO_NAME.match(k)]
         if not names:
             raise self._error("data", "holds no demo_<i> groups")
-        return sorted(names, key=lambda n: int(_DEMO_NAME.match(n).group(1)))
+        return sorted(names, key=lambda n: int(n.removeprefix("demo_")))
 
     def _validate_demo(self, name: str, deep: bool) -> int:
         group = self._file[f"data/{name}"]

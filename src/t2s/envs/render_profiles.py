@@ -242,7 +242,7 @@ def simplify_mesh(mesh: MeshData, params: Decimation) -> Simplified:
     corner_vert, corner_tex = mesh.face.ravel(), mesh.facetexcoord.ravel()
     key = mesh.vert[corner_vert]
     textured = mesh.texcoord is not None
-    if textured:
+    if mesh.texcoord is not None:
         key = np.concatenate([key, mesh.texcoord[corner_tex]], axis=1)
     uniq, welded = np.unique(key, axis=0, return_inverse=True)
     welded = welded.ravel()

@@ -29,6 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from t2s import T2SError
+from t2s.data.features import VisualForm
 from t2s.envs.libero_env import OBS_SOURCES
 from t2s.envs.step_timing import StepTimer
 from t2s.seeding import stream_seed
@@ -56,7 +57,7 @@ class EnvSpec:
     task_id: int
     image_size: int = 128
     render_profile: str = "fast"
-    vision: str | None = None
+    vision: VisualForm | None = None
     #: time each part of every step (``t2s.envs.step_timing``; ``EnvPool.step_breakdown``)
     profile: bool = False
     images: bool = True

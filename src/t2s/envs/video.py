@@ -40,7 +40,7 @@ class VideoRecorder:
         path = self.out / f"ep{result.episode:03d}-{'success' if result.success else 'fail'}.mp4"
         tmp = path.with_name(f".{path.stem}{TMP_MARK}{os.getpid()}.mp4")  # cv2 picks the format by suffix
         height, width = frames[0].shape[:2]
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter.fourcc(*"mp4v"), FPS, (width, height))
         for image in frames:
             writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         writer.release()

@@ -21,7 +21,7 @@ from t2s.data.features import TaskFeatures
 from t2s.lifelong.config import RunConfig
 
 if TYPE_CHECKING:
-    from t2s.envs.rollout import EpisodeResult
+    from t2s.envs.rollout import EnvPool, EpisodeResult
     from t2s.models.policy import Policy
 
 
@@ -69,7 +69,7 @@ class RolloutEvaluator:
         self.workers = workers or config.eval.workers
         self.on_episode = on_episode
         self.may_copy = video is None
-        self.pool = None
+        self.pool: EnvPool | None = None
 
     def evaluate(self, policy: Policy, job: EvalJob) -> tuple[list[EpisodeResult], float]:
         from t2s.envs.rollout import PolicyActor
@@ -95,7 +95,7 @@ class RolloutEvaluator:
                                     recorder.frame if recorder else None)
         return results, time.perf_counter() - start
 
-    def _pool(self, task_id: int, episodes: int):
+    def _pool(self, task_id: int, episodes: int) -> EnvPool:
         from t2s.envs.rollout import EnvPool, EnvSpec
 
         f = next(f for f in self.features.values() if f.task_id == task_id)

@@ -61,7 +61,7 @@ class RunResults:
     #: expert revision...); {} for LIBERO's own files, or runs from before it was recorded
     data_spec: dict[str, Any] = field(default_factory=dict)
     #: per task: its feature cache (path, key) and the demo file's sha256 it was built from
-    features: list[dict[str, str]] = field(default_factory=list)
+    features: list[dict[str, str | None]] = field(default_factory=list)  # source_content_sha256: None before
     algo_options: dict[str, Any] = field(default_factory=dict)
     finished_tasks: int = 0  # tasks whose row of the success matrix is complete
     trained_tasks: int = 0  # tasks trained and checkpointed (finished_tasks, or one more mid-row)
@@ -100,6 +100,13 @@ class RunResults:
                 r[e.after_task][e.task] = e.rate
         return r
 
+    def rate(self, after: int, task: int) -> float:
+        """r[after][task]; a T2SError where the run has no such evaluation (yet)."""
+        rate = self.matrix()[after][task] if after < self.finished_tasks and task <= after else None
+        if rate is None:
+            raise T2SError(f"{self.label} on {self.suite} has no evaluation of task {task + 1} after task {after + 1}")
+        return rate
+
     def stage_groups(self) -> list[list[int]]:
         """The tasks of each stage: the stored plan, or one task per stage (all in one if joint)."""
         if self.stages:
@@ -123,14 +130,14 @@ class RunResults:
         out: list[list[float | None]] = [[None] * len(done) for _ in done]
         for i, gi in enumerate(done):
             for j, gj in enumerate(done[:i + 1]):
-                rates = [r[max(gi)][t] for t in gj]
-                out[i][j] = None if None in rates else sum(rates) / len(rates)
+                rates = [rate for t in gj if (rate := r[max(gi)][t]) is not None]
+                out[i][j] = sum(rates) / len(rates) if len(rates) == len(gj) else None
         return out
 
     def curve(self, task: int) -> list[Evaluation]:
         """In-training evaluations of ``task`` while it was learnt, by epoch."""
         return sorted((e for e in self.evaluations if e.epoch is not None and e.after_task == task == e.task),
-                      key=lambda e: e.epoch)
+                      key=lambda e: e.epoch or 0)
 
     def diagonal(self, diag: str) -> list[float] | None:
         """r[m][m] as ``diag`` reads it (None: the matrix's own)."""

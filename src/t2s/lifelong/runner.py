@@ -36,7 +36,7 @@ import torch
 
 from t2s import T2SError
 from t2s.data.dataset import WindowDataset
-from t2s.data.features import TaskFeatures, load_features
+from t2s.data.features import TaskFeatures, VisualForm, load_features
 from t2s.data.generate import dataset_spec
 from t2s.files import atomic_path, directory_lock
 from t2s.lifelong.algorithms import Stage, algorithm_class
@@ -90,7 +90,7 @@ def checkpoint_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.pt"
 
 
-def find_task_features(data: Path, suite: str, task_id: int, vision_form: str, views: int = 0) -> TaskFeatures:
+def find_task_features(data: Path, suite: str, task_id: int, vision_form: VisualForm, views: int = 0) -> TaskFeatures:
     """The cached features of (suite, task) among the demo files under ``data``."""
     found = [f for f in load_features(data, vision_form=vision_form, views=views)
              if (f.suite, f.task_id) == (suite, task_id)]

@@ -320,8 +320,8 @@ def run_cells(spec: SweepSpec, out: Path, max_parallel: int | None = None, on_do
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in done:
                 cell = running.pop(future)
-                if future.exception() is not None:
-                    _record_failure(Path(out) / cell.name, future.exception())
+                if (error := future.exception()) is not None:
+                    _record_failure(Path(out) / cell.name, error)
                 on_done(cell_status(spec, out, cell))
     return [cell_status(spec, out, c) for c in spec.cells()]
 

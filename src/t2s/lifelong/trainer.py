@@ -13,6 +13,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -21,6 +22,9 @@ from torch import Tensor, nn
 from t2s.data.dataset import WindowDataset
 from t2s.lifelong.config import TrainConfig
 from t2s.threads import flush_denormals, torch_threads
+
+if TYPE_CHECKING:
+    from t2s.models.policy import Policy
 
 #: A training step's whole loss, from its batch (input noise applied).
 StepLoss = Callable[[dict[str, Tensor]], Tensor]
@@ -47,7 +51,7 @@ def make_optimizer(params: list[nn.Parameter], config: TrainConfig, total_steps:
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def perturb(batch: dict[str, Tensor], policy: nn.Module, config: TrainConfig) -> dict[str, Tensor]:
+def perturb(batch: dict[str, Tensor], policy: Policy, config: TrainConfig) -> dict[str, Tensor]:
     """The batch with the configured input noise (drawn from torch's seeded generator)."""
     if config.feature_noise <= 0 and config.proprio_noise <= 0:
         return batch
@@ -59,7 +63,7 @@ def perturb(batch: dict[str, Tensor], policy: nn.Module, config: TrainConfig) ->
 
 
 def train_task(
-    policy: nn.Module,
+    policy: Policy,
     task: int,
     data: WindowDataset,
     config: TrainConfig,

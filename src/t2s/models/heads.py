@@ -15,7 +15,7 @@ time step; ``chunk = 1`` is the paper's one action per step.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -46,7 +46,7 @@ class GMMHead:
             "logits": logits,
         }
 
-    def log_prob(self, out: dict[str, Tensor], actions: Tensor, mask: Tensor | None = None) -> Tensor:
+    def log_prob(self, out: Mapping[str, Tensor], actions: Tensor, mask: Tensor | None = None) -> Tensor:
         """log p(chunk) per step ``(...)`` for chunks ``(..., chunk, action_dim)``; ``mask``
         ``(..., chunk)`` leaves targets out of the chunk's density."""
         log_p = Normal(out["means"], out["stds"]).log_prob(actions.unsqueeze(-3)).sum(-1)  # (..., modes, chunk)
@@ -54,7 +54,7 @@ class GMMHead:
             log_p = log_p * mask.unsqueeze(-2)
         return torch.logsumexp(out["logits"].log_softmax(-1) + log_p.sum(-1), dim=-1)
 
-    def loss(self, out: dict[str, Tensor], actions: Tensor, mask: Tensor) -> Tensor:
+    def loss(self, out: Mapping[str, Tensor], actions: Tensor, mask: Tensor) -> Tensor:
         """Mean over steps with a target of −log p(chunk), the chunk's masked-out actions left out."""
         steps = mask.amax(-1)
         return -(self.log_prob(out, actions, mask) * steps).sum() / steps.sum().clamp_min(1)
@@ -63,7 +63,7 @@ class GMMHead:
         """Whether ``predict`` draws random numbers (then a rollout depends on its sampling seed)."""
         return not greedy
 
-    def draw(self, out: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+    def draw(self, out: Mapping[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
         """One chunk per step ``(..., chunk, action_dim)`` drawn from the mixture."""
         logits = out["logits"]
         mode = torch.multinomial(logits.softmax(-1).reshape(-1, self.modes), 1, generator=generator)
@@ -71,7 +71,7 @@ class GMMHead:
                                                          dtype=out["stds"].dtype, device=out["stds"].device)
         return self._pick(means, mode.reshape(logits.shape[:-1]))
 
-    def predict(self, out: dict[str, Tensor], greedy: bool = False,
+    def predict(self, out: Mapping[str, Tensor], greedy: bool = False,
                 generators: Sequence[torch.Generator | None] | None = None) -> Tensor:
         """A chunk ``(..., chunk, action_dim)``: sampled as LIBERO evaluates, or the likeliest mode's mean.
 
@@ -100,7 +100,7 @@ class MSEHead:
         """``actions``: ``(..., chunk, action_dim)``."""
         return {"actions": raw.unflatten(-1, (self.chunk, self.action_dim))}
 
-    def loss(self, out: dict[str, Tensor], actions: Tensor, mask: Tensor) -> Tensor:
+    def loss(self, out: Mapping[str, Tensor], actions: Tensor, mask: Tensor) -> Tensor:
         """Mean squared error over the real targets."""
         squared = (out["actions"] - actions).pow(2).mean(-1)
         return (squared * mask).sum() / mask.sum().clamp_min(1)
@@ -108,7 +108,7 @@ class MSEHead:
     def samples(self, greedy: bool) -> bool:
         return False
 
-    def predict(self, out: dict[str, Tensor], greedy: bool = False,
+    def predict(self, out: Mapping[str, Tensor], greedy: bool = False,
                 generators: Sequence[torch.Generator | None] | None = None) -> Tensor:
         return out["actions"]
 

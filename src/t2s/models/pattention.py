@@ -29,7 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 import torch
@@ -75,7 +75,8 @@ class PattentionConfig:
     the output; it sets how fast Adam turns them (its steps are about lr whatever a
     parameter's size), so Tokenformer's 0.02 turns them fast relative to their size; 0.1
     fits as fast as the twin (``PolicyConfig``).
-    ``seed`` fixes the language projection (embed_dim → d_in) and the task-id embeddings.
+    ``seed`` draws every untrained value (``seeded_init``): the pool's initial tokens, the
+    language projection (embed_dim → d_in) and the task-id embeddings.
     """
 
     d_in: int
@@ -133,20 +134,20 @@ class TaskTokens:
 class Pattention(nn.Module):
     """Θ(X Kᵀ) V over the tokens a task selected from this layer's pool (module docstring)."""
 
+    fresh_keys: Tensor
+    fresh_values: Tensor
+    projection: Tensor
+    task_embeddings: Tensor
+    selection: Tensor
+    owner: Tensor
+    order: Tensor
+
     def __init__(self, config: PattentionConfig) -> None:
         super().__init__()
         self.config = config
         c = config
-        value_std = 2.0 / (c.n_layers * math.sqrt(c.model_dim or c.d_in))
-        if c.normalisation == "softmax":
-            value_std /= math.sqrt(c.tokens_per_task)
-        key_std = SOFTMAX_KEY_STD if c.normalisation == "softmax" else c.key_std
-        self.register_buffer("fresh_keys", torch.randn(c.n_tokens, c.d_in) * key_std)
-        self.register_buffer("fresh_values", torch.randn(c.n_tokens, c.d_out) * value_std)
-        generator = torch.Generator().manual_seed(c.seed)
-        self.register_buffer("projection", torch.randn(c.embed_dim, c.d_in, generator=generator))
-        if c.guidance == "task_id":
-            self.register_buffer("task_embeddings", torch.randn(c.num_tasks, c.embed_dim, generator=generator))
+        for name, value in seeded_init(c).items():
+            self.register_buffer(name, value, persistent=False)
         self.register_buffer("selection", torch.zeros(c.num_tasks, c.n_tokens, dtype=torch.bool))
         self.register_buffer("owner", torch.full((c.n_tokens,), -1, dtype=torch.long))
         self.register_buffer("order", torch.full((c.num_tasks,), -1, dtype=torch.long))
@@ -364,8 +365,11 @@ class Pattention(nn.Module):
         """Nothing to restore: ``_load_from_state_dict`` checks the config before anything loads."""
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
-        """Check the checkpoint's config, then size the blocks to its selections before they load."""
-        self._check_checkpoint_config(state_dict.get(prefix + "_extra_state"), prefix)
+        """Check the checkpoint's config, rebuild its untrained values, and size the blocks to
+        its selections before they load."""
+        extra = self._checkpoint_config(state_dict.get(prefix + "_extra_state"), prefix)
+        self._restore_init(extra, {name: state_dict.pop(prefix + name)
+                                             for name in _STORED_BEFORE if prefix + name in state_dict})
         owner, order = state_dict[prefix + "owner"], state_dict[prefix + "order"]
         current = int(order.argmax()) if bool((order >= 0).any()) else None
         for task in range(self.config.num_tasks):
@@ -375,7 +379,18 @@ class Pattention(nn.Module):
         self._groups.clear()
         super()._load_from_state_dict(state_dict, prefix, *args)
 
-    def _check_checkpoint_config(self, extra: dict[str, Any] | None, prefix: str) -> None:
+    def _restore_init(self, stored: dict[str, Any], values: dict[str, Tensor]) -> None:
+        """The saved layer's untrained values: those an older checkpoint holds (``values``),
+        else drawn again from its config, whose init-only fields (seed, key scale) may differ
+        from this layer's; this layer takes them on, so a further save stores the same."""
+        init_only = {f.name: stored[f.name] for f in fields(PattentionConfig)
+                     if f.metadata.get("init_only") and f.name in stored}
+        self.config = replace(self.config, **init_only)
+        for name, value in {**seeded_init(self.config), **values}.items():
+            getattr(self, name).copy_(value)
+
+    def _checkpoint_config(self, extra: dict[str, Any] | None, prefix: str) -> dict[str, Any]:
+        """The layer config a checkpoint stored, once it is known to fit this layer."""
         where = f"Pattention layer {prefix.rstrip('.')!r}" if prefix else "this Pattention layer"
         if not isinstance(extra, dict) or "config" not in extra:
             raise T2SError(
@@ -387,6 +402,32 @@ class Pattention(nn.Module):
                 f"checkpoint does not fit {where} (" + "; ".join(diff) + "); "
                 "build the model with the checkpoint's configuration"
             )
+        return extra["config"]
+
+
+# A checkpoint of a layer before its initial values were seeded (they were then drawn from
+# torch's global random state and stored in the state dict; 57 of a 60 MB laptop checkpoint).
+_STORED_BEFORE = ("fresh_keys", "fresh_values", "projection", "task_embeddings")
+
+
+def seeded_init(c: PattentionConfig) -> dict[str, Tensor]:
+    """The layer's untrained values, a function of its config alone (``c.seed`` above all).
+
+    They are the bulk of a pool (every unused token, the projection), so a checkpoint
+    stores only selections and trained blocks, and rebuilds these from the stored config.
+    The pool is drawn before the task-id embeddings, so guidance never changes it.
+    """
+    value_std = 2.0 / (c.n_layers * math.sqrt(c.model_dim or c.d_in))
+    if c.normalisation == "softmax":
+        value_std /= math.sqrt(c.tokens_per_task)
+    key_std = SOFTMAX_KEY_STD if c.normalisation == "softmax" else c.key_std
+    generator = torch.Generator().manual_seed(c.seed)
+    init = {"projection": torch.randn(c.embed_dim, c.d_in, generator=generator),
+            "fresh_keys": torch.randn(c.n_tokens, c.d_in, generator=generator) * key_std,
+            "fresh_values": torch.randn(c.n_tokens, c.d_out, generator=generator) * value_std}
+    if c.guidance == "task_id":
+        init["task_embeddings"] = torch.randn(c.num_tasks, c.embed_dim, generator=generator)
+    return init
 
 
 # ------------------------------------------------------------- whole models

@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Any, Literal, Self, cast
 
 import numpy as np
 import torch
@@ -47,14 +47,15 @@ from torch import Tensor, nn
 
 import t2s.models.pattention as pools
 from t2s import T2SError
+from t2s.data.features import VisualForm
 from t2s.dataclass_checks import INIT_ONLY, absent, check_choices, fill_absent, stored_differences
 from t2s.files import atomic_path
 from t2s.models.heads import GMMHead, Head, MSEHead
 from t2s.models.pattention import Guidance, Normalisation, Pattention, PattentionConfig, TaskTokens
 from t2s.models.transformer import LayerFactory, TemporalTransformer, linear_factory, sinusoid
+from t2s.seeding import stream_seed
 
 HeadKind = Literal["gmm", "mse"]
-VisualForm = Literal["pooled", "map"]
 CHECKPOINT_FORMAT = "t2s-policy/1"
 
 
@@ -84,7 +85,8 @@ class PolicyConfig:
     ``min_std``: the GMM head's floor on each std. LIBERO's 1e-4 (the ``libero`` profile) let the
     likelihood spike in training here, and its sampled actions succeeded in 70 % of the
     episodes on libero_goal 8 where 0.05 gave 95 % (MSE: 90 %; benchmarks/results/gmm_head.md).
-    ``seed`` fixes the initial values (and the pools' fixed language projections).
+    ``seed`` fixes the initial values: the twin's from torch's generator seeded with it, each
+    T2S layer's from its own stream of it (``pattention_factory``).
     """
 
     language_dim: int = 384
@@ -173,8 +175,9 @@ def make_head(config: PolicyConfig) -> Head:
 
 
 def pattention_factory(config: PolicyConfig, num_tasks: int) -> LayerFactory:
-    """Pattention maps with pools of j·num_tasks tokens; each layer its own projection seed."""
-    seeds = itertools.count(config.seed)
+    """Pattention maps with pools of j·num_tasks tokens, each layer's untrained values drawn
+    from its own seed (stream ``policy.pool``, position: the layer's place in construction)."""
+    seeds = (stream_seed(config.seed, "policy.pool", layer) for layer in itertools.count())
 
     def make(d_in: int, d_out: int, tokens: int, mlp: bool) -> nn.Module:  # a Pattention is an MLP anyway
         return Pattention(PattentionConfig(
@@ -186,11 +189,19 @@ def pattention_factory(config: PolicyConfig, num_tasks: int) -> LayerFactory:
     return make
 
 
+def proprio_statistics(proprio: np.ndarray | Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and std (floored: a gripper finger barely moves in some tasks) of ``(steps, 9)`` data."""
+    proprio = torch.as_tensor(np.asarray(proprio), dtype=torch.float32)
+    return proprio.mean(0), proprio.std(0).clamp_min(1e-3)
+
+
 class Policy(nn.Module):
     """The architecture (module docstring), with its maps from ``make``; see the subclasses."""
 
     #: PolicyConfig fields this class never reads (``PolicyConfig.in_effect``).
     unread: tuple[str, ...] = ()
+    proprio_mean: Tensor
+    proprio_std: Tensor
 
     def __init__(self, config: PolicyConfig, make: LayerFactory, num_tasks: int | None) -> None:
         super().__init__()
@@ -215,7 +226,7 @@ class Policy(nn.Module):
 
     # ------------------------------------------------------------------ forward
 
-    def forward(self, batch: Mapping[str, Tensor], task: int, latents: bool = False) -> dict[str, Tensor]:
+    def forward(self, batch: Mapping[str, Tensor], task: int, latents: bool = False) -> dict[str, Any]:
         """Head outputs per step (``heads.py``) and ``features`` (B, T, d_model): the head's input;
         with ``latents``, also ``latents``: each modality's input tokens (``encode``)."""
         steps = self._check_batch(batch, targets=False)[1]
@@ -250,13 +261,17 @@ class Policy(nn.Module):
         x = layer(features, task)
         return x + cells.to(x)
 
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What training the current task may change (each kind says)."""
+        raise NotImplementedError
+
     def fit_proprio_normalisation(self, proprio: np.ndarray | Tensor) -> None:
         """Set the proprioception statistics from ``(steps, 9)`` training data (once per run:
         changing them later would change what every earlier task's policy computes)."""
-        proprio = torch.as_tensor(np.asarray(proprio), dtype=torch.float32)
+        mean, std = proprio_statistics(proprio)
         with torch.no_grad():
-            self.proprio_mean.copy_(proprio.mean(0))
-            self.proprio_std.copy_(proprio.std(0).clamp_min(1e-3))
+            self.proprio_mean.copy_(mean)
+            self.proprio_std.copy_(std)
 
     def loss(self, batch: Mapping[str, Tensor], task: int, out: Mapping[str, Tensor] | None = None) -> Tensor:
         """Scalar behaviour-cloning loss over every step (and chunk target) the mask keeps;
@@ -400,18 +415,16 @@ class Policy(nn.Module):
         """
         state = _read_checkpoint(path)
         extra = state["_extra_state"]
-        kinds = {kind.__name__: kind for kind in ARCHITECTURES.values()}
-        if cls is Policy and extra["kind"] in kinds:
-            cls = kinds[extra["kind"]]
-        if extra["kind"] != cls.__name__:
+        kind = {kind.__name__: kind for kind in ARCHITECTURES.values()}.get(extra["kind"])
+        if kind is None or not issubclass(kind, cls):
             raise T2SError(f"{path} holds a {extra['kind']}, not a {cls.__name__}; load it with {extra['kind']}.load")
         names = {f.name for f in fields(PolicyConfig)}
         stored = fill_absent(PolicyConfig, extra["config"])
         if set(stored) != names:
             raise T2SError(f"{path} was saved by another version of t2s (policy config fields differ)")
-        policy = cls(PolicyConfig(**stored), num_tasks=extra["num_tasks"])
+        policy = kind(PolicyConfig(**stored), num_tasks=extra["num_tasks"])
         policy.load_state_dict(state)
-        return policy
+        return cast(Self, policy)  # a subclass of cls: checked above
 
     def restore(self, path: str | Path) -> None:
         """Load a checkpoint into this policy; a T2SError if it was saved with another configuration."""
@@ -502,7 +515,7 @@ class LinearPolicy(Policy):
 
 
 #: ``t2s``: the tokenized policy; ``linear``: its ``nn.Linear`` twin (the baselines').
-ARCHITECTURES: dict[str, type[Policy]] = {"t2s": T2SPolicy, "linear": LinearPolicy}
+ARCHITECTURES: dict[str, type[T2SPolicy] | type[LinearPolicy]] = {"t2s": T2SPolicy, "linear": LinearPolicy}
 
 
 def make_policy(architecture: str, config: PolicyConfig, num_tasks: int) -> Policy:

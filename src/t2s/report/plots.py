@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -55,7 +56,7 @@ def stage_ends(run: RunResults) -> dict[int, tuple[int, float]]:
     a one-task stage ended with, which differ from its last in-training evaluation's where the
     stage trained on after it (PackNet's retraining after pruning)."""
     matrix, losses = run.matrix(), stage_losses(run)
-    return {k: (len(losses[str(k + 1)]), 100 * matrix[k][k]) for k in range(run.finished_tasks)
+    return {k: (len(losses[str(k + 1)]), 100 * run.rate(k, k)) for k in range(run.finished_tasks)
             if str(k + 1) in losses and matrix[k][k] is not None}
 
 
@@ -132,7 +133,7 @@ def token_usage(run: RunResults, path: Path) -> Path | None:
     return _save(fig, path)
 
 
-Stats = dict[object, dict[tuple[str, str], tuple[float, float]]]  # value -> (reading, metric) -> mean, SE
+Stats = dict[Any, dict[tuple[str, str], tuple[float, float]]]  # option value -> (reading, metric) -> mean, SE
 
 
 def mu_curve(stats: Stats, readings: tuple[str, ...], metrics: tuple[str, ...], title: str, path: Path) -> Path:
@@ -175,11 +176,16 @@ def tokens_and_success(groups: dict[str, list[RunResults]], title: str, path: Pa
     """Per task: the trained share of its active tokens and its final success, per variant (mean over runs)."""
     from t2s.report.summary import trainable_tokens
 
+    def shares_of(run: RunResults) -> list[float]:
+        tokens = trainable_tokens(run)
+        assert tokens is not None, "every variant here is T2S, with token pools"
+        return [100 * t["trainable_of_active"] for t in tokens["per_task"]]
+
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.5), layout="constrained")
     width = 0.8 / len(groups)
     for i, (name, runs) in enumerate(groups.items()):
-        shares = np.mean([[100 * t["trainable_of_active"] for t in trainable_tokens(r)["per_task"]] for r in runs], 0)
-        success = np.mean([[100 * r.matrix()[m][m] for m in range(r.finished_tasks)] for r in runs], 0)
+        shares = np.mean([shares_of(r) for r in runs], 0)
+        success = np.mean([[100 * r.rate(m, m) for m in range(r.finished_tasks)] for r in runs], 0)
         tasks = np.arange(1, len(shares) + 1)
         left.plot(tasks, shares, marker="o", label=name)
         right.bar(tasks + (i - (len(groups) - 1) / 2) * width, success, width, label=name)

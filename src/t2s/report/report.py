@@ -32,11 +32,11 @@ RUNS_DIR = "runs"  # REPORT/runs/<name>/results.json: the report's copy of each 
 
 
 def _mean_se(values: list[float | None]) -> str:
-    values = [100 * v for v in values if v is not None]
-    if not values:
+    percents = [100 * v for v in values if v is not None]
+    if not percents:
         return "–"
-    mean, se = mean_se(values)
-    return f"{mean:.1f}" if len(values) == 1 else f"{mean:.1f} ± {se:.1f}"
+    mean, se = mean_se(percents)
+    return f"{mean:.1f}" if len(percents) == 1 else f"{mean:.1f} ± {se:.1f}"
 
 
 def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
@@ -193,10 +193,10 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     for name, run_dir, run in zip(names, run_dirs, runs):
         if is_single_task(run):
             continue
-        figures = [plots.success_matrix(run, out / f"{name}_matrix.png"),
-                   plots.learning_curves(run, out / f"{name}_curves.png"),
-                   plots.token_usage(run, out / f"{name}_tokens.png")]
-        figures = [figure for figure in figures if figure]
+        drawn = [plots.success_matrix(run, out / f"{name}_matrix.png"),
+                 plots.learning_curves(run, out / f"{name}_curves.png"),
+                 plots.token_usage(run, out / f"{name}_tokens.png")]
+        figures = [figure for figure in drawn if figure]
         config = run.config
         parts += [
             f"## {run.label} on {run.suite}, seed {run.seed}", "",
@@ -335,7 +335,7 @@ def _unread(run: RunResults, config: RunConfig) -> tuple[str, ...]:
 
 def _single_task_runs_md(run_dirs: list[Path], runs: list[RunResults]) -> list[str]:
     """One line per one-task run (its matrix is its one number): where it is and how it ran."""
-    lines = [f"- `{d}`: {r.label} on {r.suite} task {r.task_ids[0]}, seed {r.seed}, {100 * r.matrix()[0][0]:.0f} % "
+    lines = [f"- `{d}`: {r.label} on {r.suite} task {r.task_ids[0]}, seed {r.seed}, {100 * r.rate(0, 0):.0f} % "
              f"of {r.config['eval']['episodes']} episodes{_states(r.config['eval'])}; profile "
              f"`{r.config['profile']}`; commit `{r.provenance.get('git_commit')}`; {r.cost_note()}"
              for d, r in zip(run_dirs, runs) if is_single_task(r)]

@@ -42,8 +42,8 @@ def _means(runs: list[RunResults]) -> dict[str, dict[str, dict[str, float]]]:
         row["final"].append(100 * run.final_success())
         metrics = None if run.joint else metrics_by_diag(run)["final"]
         for key, _, _ in METRICS:
-            if metrics and metrics[key] is not None:
-                row[key].append(100 * metrics[key])
+            if metrics and (value := metrics[key]) is not None:
+                row[key].append(100 * value)
     out: dict[str, dict[str, dict[str, float]]] = defaultdict(dict)
     for (suite, algo), row in values.items():
         out[suite][algo] = {k: sum(v) / len(v) for k, v in row.items() if v}
@@ -66,7 +66,7 @@ def _same_demos(runs: list[RunResults], suite: str) -> tuple[bool, str] | None:
     files: dict[int, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     for run, label in compared:
         for task, entry in zip(run.task_ids, run.features):
-            files[task][entry[hash_key]].append(f"{label} seed {run.seed}")
+            files[task][str(entry[hash_key])].append(f"{label} seed {run.seed}")
     differ = {task: by_file for task, by_file in sorted(files.items()) if len(by_file) > 1}
     if not differ:
         return True, f"all {len(compared)} runs learned each task from the same {what}"
@@ -90,7 +90,7 @@ def sanity_md(runs: list[RunResults]) -> list[str]:
                 checks.append((nbt < seq, f"{algo} forgets less than sequential: NBT {nbt:.1f} vs {seq:.1f}"))
         others = {a: v["final"] for a, v in algos.items() if a != "multitask"}
         if "multitask" in algos and others:
-            best, top = max(others, key=others.get), algos["multitask"]["final"]
+            best, top = max(others, key=lambda a: others[a]), algos["multitask"]["final"]
             checks.append((top >= others[best], f"multitask is the upper bound on mean final success: {top:.1f} vs "
                            f"the best other, {best}, {others[best]:.1f}"))
         for a, b in combinations(sorted(a for a in algos if suite in TABLE_I.get(a, {})), 2):

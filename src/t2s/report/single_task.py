@@ -65,8 +65,8 @@ def _lifelong(runs: list[RunResults]) -> tuple[dict[tuple[str, int, str], list[f
             continue
         matrix = run.matrix()
         for m, task in enumerate(run.task_ids):
-            if m < len(matrix) and matrix[m][m] is not None:
-                diagonals[(run.suite, task, run.label)].append(100 * matrix[m][m])
+            if m < len(matrix) and (rate := matrix[m][m]) is not None:
+                diagonals[(run.suite, task, run.label)].append(100 * rate)
         mine, seen = _states(run), states.get((run.suite, run.label))
         states[(run.suite, run.label)] = mine if seen is None else range(max(mine.start, seen.start),
                                                                           min(mine.stop, seen.stop))
@@ -101,7 +101,7 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
         for task in tasks:
             row: dict[str, list[float]] = {}
             for m in methods:
-                row[f"{m} single"] = [100 * r.matrix()[0][0] for r in single.get((suite, task, m), [])]
+                row[f"{m} single"] = [100 * r.rate(0, 0) for r in single.get((suite, task, m), [])]
             for m in compared:
                 states = lifelong_states[(suite, m)]
                 kept = diagonals.get((suite, task, m), [])
@@ -115,7 +115,7 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
             cells = [(f"{row[c][0]:+.0f}" if c.endswith(" Δ") else _cell(row[c])) if row.get(c) else ""
                      for c in header]
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
-        mean_row = [f"{sum(v) / len(v):.1f}" if (v := means.get(c)) else "" for c in header]
+        mean_row = [f"{sum(task_means) / len(task_means):.1f}" if (task_means := means.get(c)) else "" for c in header]
         lines.append("| mean over tasks | " + " | ".join(mean_row) + " |")
         ranges = ", ".join(f"{r.start}–{r.stop - 1}" for r in sorted(alone_states, key=lambda r: r.start))
         parts += [f"One-task runs of {suite} roll out init states {ranges}.", "", *lines, ""]

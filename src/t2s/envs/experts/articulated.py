@@ -263,8 +263,8 @@ def plan_push(scene: Scene, obj: str, region: str) -> list[np.ndarray]:
                     continue  # the arm is nearly stretched out there, at table height
                 length = sum(np.linalg.norm(b - a) for a, b in zip(path[:-1], path[1:]))
                 clear = min(_clearance(obstacles, path, radius), PUSH_CLEARANCE)
-                score = (10.0 * clear - 0.1 * length - 0.2 * np.linalg.norm(aim - centre)
-                         - 0.01 * len(path))
+                score = float(10.0 * clear - 0.1 * length - 0.2 * np.linalg.norm(aim - centre)
+                              - 0.01 * len(path))
                 if score > best_score:
                     best, best_score = path[1:], score
     return [p for p, prev in zip(best, [start, *best]) if np.linalg.norm(p - prev) > PUSH_TOL]
@@ -360,6 +360,7 @@ def _put_in_drawer(obj: str, region: str) -> P.Script:
 
     def skill(scene: Scene, servo: Servo) -> P.Plan:
         drawer = find_drawer(scene, region)
+        assert drawer is not None, f"{region} slides: skill_for gave it this skill"
         if not drawer.opened(scene, margin=0.01):
             park = _staging_site(scene, region)
             if park is not None and _overhung(scene, drawer, region, obj):
@@ -394,8 +395,8 @@ def articulated_script(scene: Scene) -> tuple[P.Script, str]:
     """One skill per goal predicate of the scene's task, in order; and the script's name."""
     env = scene.env
     goal = scene.goal()
-    skills = [skill_for(scene, p) for p in goal]
-    if not skills or any(s is None for s in skills):
+    skills = [skill for p in goal if (skill := skill_for(scene, p)) is not None]
+    if not skills or len(skills) < len(goal):
         task = env.task
         raise T2SError(
             f"no scripted expert for {task.suite} task {task.task_id} ({task.language!r}): "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -61,9 +62,9 @@ def run_bench(suite: str, task_ids: list[int], episodes: int, seed: int, *,
     reset) and the scripts' revision with the stack: success rates measured from one exact
     start pose and from noisy ones, or of other scripts, are not the same table.
     """
-    report = {"suite": suite, "seed": seed, "cameras": cameras, "max_steps": max_steps,
-              "robot_init_noise": robot_init_noise, "expert_revision": REVISION,
-              "stack": versions(), "tasks": []}
+    report: dict[str, Any] = {"suite": suite, "seed": seed, "cameras": cameras, "max_steps": max_steps,
+                              "robot_init_noise": robot_init_noise, "expert_revision": REVISION,
+                              "stack": versions(), "tasks": []}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeRemainingColumn())
     with Progress(*columns) as progress:

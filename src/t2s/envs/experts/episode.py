@@ -80,7 +80,8 @@ def rollout_expert(env, seed: int, max_steps: int = DEFAULT_MAX_STEPS,
     expert = expert or make_expert(env)
     expert.begin()
     init_state = env.get_state()
-    states, actions, executed, proprio = [], [], [], {k: [] for k in _proprio(obs)}
+    states, actions, executed = [], [], []
+    proprio: dict[str, list[np.ndarray]] = {k: [] for k in _proprio(obs)}
     noise = action_noise_rng(seed)
     success = False
     for _ in range(max_steps):

@@ -46,7 +46,7 @@ class Expert:
         self.finished, self.script_ok = False, None
 
     def act(self) -> np.ndarray:
-        if self._plan is None:
+        if self._plan is None or self.servo is None:
             raise RuntimeError("Expert.act() before begin()")
         if not self.finished:
             try:

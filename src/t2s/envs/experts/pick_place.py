@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from t2s import T2SError
 from t2s.envs.experts import primitives as P
 from t2s.envs.experts.control import Servo, yaw_to_align
 from t2s.envs.experts.scene import Predicate, Scene
@@ -85,7 +86,12 @@ class Drop:
 
 def _support_body(scene: Scene, dest: str) -> str:
     """The body whose surface receives the object (a region's parent, or the object)."""
-    return scene.site_parent(dest) if scene.is_site(dest) else dest
+    if not scene.is_site(dest):
+        return dest
+    parent = scene.site_parent(dest)
+    if parent is None:
+        raise T2SError(f"region {dest!r} belongs to no body: there is no surface to place on")
+    return parent
 
 
 def _surface(scene: Scene, support: str, xy: np.ndarray, top: float) -> float | None:

@@ -203,6 +203,7 @@ class Scene:
             width = proj.max() - proj.min()
             if best is None or width < best[0]:
                 best = (width, u, proj)
+        assert best is not None  # the loop ran: step_deg < 180
         width, u, proj = best
         v = np.array([-u[1], u[0]])
         proj_v = xy @ v

@@ -29,6 +29,7 @@ sample count: ``image``, ``text``, ``extra`` and ``policy`` (each 1.0) and ``kl_
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -89,9 +90,10 @@ class M2Distill(ExperienceReplay):
         new = self.policy(batch, k, latents=True)
         return self.policy.loss(batch, k, new) + self.distillation(batch, new, k)
 
-    def distillation(self, batch: dict[str, Tensor], new: dict[str, Tensor], k: int) -> Tensor:
+    def distillation(self, batch: dict[str, Tensor], new: dict[str, Any], k: int) -> Tensor:
         """The weighted sum of the four terms (module docstring) on one batch, given the
         student's forward on it."""
+        assert self.teacher is not None, "task 0 has no teacher: step_loss distils from task 1 on"
         with torch.no_grad():
             old = self.teacher(batch, k, latents=True)
         total = torch.zeros(())

@@ -25,6 +25,7 @@ from t2s.models.policy import Policy, T2SPolicy
 
 @register("t2s")
 class T2S(Algorithm):
+    policy: T2SPolicy
     option_defaults = {"mu": None, "guidance": None, "naive_tokens": False}
 
     def __init__(self, config: RunConfig, num_tasks: int, **options: Any) -> None:

@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 from t2s import T2SError
+from t2s.data.features import VisualForm
 from t2s.files import atomic_path, cache_root, file_sha256
 from t2s.threads import flush_denormals, torch_threads
 
-Form = Literal["map", "pooled"]
 Backend = Literal["auto", "torch", "onnxruntime"]
 Runner = Callable[[np.ndarray], np.ndarray]
 
@@ -139,7 +139,7 @@ class VisionEncoder:
 
     def __init__(
         self,
-        form: Form = "map",
+        form: VisualForm = "map",
         image_size: int = 128,
         backend: Backend = "auto",
         cache_dir: Path | None = None,

@@ -44,6 +44,8 @@ class Lotus(ExperienceReplay):
 
     option_defaults = {**ExperienceReplay.option_defaults, "k": 2, "scale": 1.0, "min_length": 30,
                        "min_members": 15, "horizon": 30, "meta_every": 5, "protocol": "sequential", "base_tasks": 6}
+    # Not a Policy: a library of them under a meta-controller, with every method a run calls.
+    policy: HierarchicalPolicy  # type: ignore[assignment]
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -69,7 +71,7 @@ class Lotus(ExperienceReplay):
         base = tuple(range(int(self.options["base_tasks"])))
         return [Stage(base, base), *one_task_after_another(num_tasks)[len(base):]]
 
-    def make_policy(self) -> HierarchicalPolicy:
+    def make_policy(self) -> HierarchicalPolicy:  # type: ignore[override]
         return HierarchicalPolicy(self.config.policy, int(self.options["horizon"]), int(self.options["meta_every"]),
                                   seed=self.config.policy.seed)
 

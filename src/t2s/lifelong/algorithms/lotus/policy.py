@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from t2s import T2SError
-from t2s.models.policy import History, LinearPolicy, Policy, PolicyConfig, eval_mode
+from t2s.models.policy import History, LinearPolicy, PolicyConfig, eval_mode, proprio_statistics
 
 #: The meta-controller's skill outputs (LOTUS's fixed 20, masked to the skills found).
 MAX_SKILLS = 20
@@ -96,7 +96,7 @@ class SkillHistory:
     def __init__(self, language: Tensor, generator: torch.Generator | None) -> None:
         self.language, self.generator = language, generator
         self.step = -1
-        self.newest: dict[str, Tensor] = {}
+        self.newest: dict[str, Tensor | np.ndarray] = {}
         self.skill: int | None = None
         self.inner: History | None = None
         self.steps: list = []  # act_batch's emptiness check: the newest step, once pushed
@@ -109,12 +109,21 @@ class SkillHistory:
         if self.inner is not None:
             self.inner.push(proprio, agentview, eye_in_hand)
 
+    def acting(self) -> tuple[int, History]:
+        """The skill acting in this rollout and its own history, chosen at the first step
+        (``act_batch`` decides on every rollout's first step)."""
+        if self.skill is None or self.inner is None:
+            raise RuntimeError("no skill chosen yet: HierarchicalPolicy.act_batch chooses one at the first step")
+        return self.skill, self.inner
+
 
 class HierarchicalPolicy(nn.Module):
     """LOTUS's skills and meta-controller (module docstring). ``trained_skills``: the ones
     the current stage may change (LOTUS trains only the skills the new task's segments use)."""
 
     unread = LinearPolicy.unread  # its skills are twins: no token pool
+    proprio_mean: Tensor
+    proprio_std: Tensor
 
     def __init__(self, config: PolicyConfig, horizon: int = 30, meta_every: int = 5, seed: int = 0) -> None:
         super().__init__()
@@ -142,11 +151,15 @@ class HierarchicalPolicy(nn.Module):
 
     def fit_proprio_normalisation(self, proprio: np.ndarray | Tensor) -> None:
         """The policies' statistics (``Policy.fit_proprio_normalisation``), shared by every skill."""
-        Policy.fit_proprio_normalisation(self, proprio)
+        mean, std = proprio_statistics(proprio)
+        with torch.no_grad():
+            self.proprio_mean.copy_(mean)
+            self.proprio_std.copy_(std)
         for skill in self.skills:
             self._share_statistics(skill)
 
-    def _share_statistics(self, skill: LinearPolicy) -> None:
+    def _share_statistics(self, skill: nn.Module) -> None:
+        assert isinstance(skill, LinearPolicy)  # what grow adds
         with torch.no_grad():
             skill.proprio_mean.copy_(self.proprio_mean)
             skill.proprio_std.copy_(self.proprio_std)
@@ -173,7 +186,7 @@ class HierarchicalPolicy(nn.Module):
             rows = torch.nonzero(skills == s).squeeze(1)
             part = {k: v[rows] for k, v in batch.items() if k not in ("language",)}
             part["language"] = subgoals[rows]
-            total = total + self.skills[s].loss(part, 0) * len(rows) / len(skills)
+            total = total + self._skill(s).loss(part, 0) * len(rows) / len(skills)
         newest = batch["agentview"][:, 0]  # window step 0: the window's own frame (history 1 in the laptop profile)
         return total + self.meta.loss(newest, batch["language"], skills, subgoals, len(self.skills))
 
@@ -203,15 +216,21 @@ class HierarchicalPolicy(nn.Module):
             for h, skill, subgoal in zip(due, skills.tolist(), subgoals):
                 if skill != h.skill:  # a new skill starts from a fresh history, as LOTUS resets it
                     h.skill = skill
-                    h.inner = self.skills[skill].new_history(subgoal)
+                    h.inner = self._skill(skill).new_history(subgoal)
                     h.inner.generator = h.generator
                     h.inner.push(**h.newest)
-                h.inner.language = subgoal
+                h.acting()[1].language = subgoal
         actions = torch.zeros(len(histories), self.config.action_dim)
-        for skill in sorted({h.skill for h in histories}):
-            rows = [i for i, h in enumerate(histories) if h.skill == skill]
-            actions[rows] = self.skills[skill].act_batch([histories[i].inner for i in rows], 0, greedy)
+        acting = [h.acting() for h in histories]
+        for skill in sorted({s for s, _ in acting}):
+            rows = [i for i, (s, _) in enumerate(acting) if s == skill]
+            actions[rows] = self._skill(skill).act_batch([acting[i][1] for i in rows], 0, greedy)
         return actions
+
+    def _skill(self, k: int) -> LinearPolicy:
+        skill = self.skills[k]
+        assert isinstance(skill, LinearPolicy)  # what grow adds
+        return skill
 
     def fingerprint(self, task: int) -> str:
         """A hash of every skill and the meta-controller: all of it can act for any task."""
