@@ -392,7 +392,7 @@ def test_m2distill_terms_vanish_at_the_teacher_and_grow_as_the_student_moves(dat
     text_only = _m2distill(run, image=0.0, extra=0.0, policy=0.0)
     text_only.policy.load_state_dict(algo.policy.state_dict())
     text_only.policy.eval()
-    assert float(_distillation(text_only, batch, 1)) == 0.0
+    assert float(_distillation(text_only, batch, 1).detach()) == 0.0
 
 
 def test_m2distill_runs_one_student_forward_per_batch(data: Path, tmp_path: Path):

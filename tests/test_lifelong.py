@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -290,6 +291,25 @@ def _assert_same_run(whole: Path, resumed: Path) -> None:
     assert strip(a) == strip(b)
     final_a, final_b = (torch.load(checkpoint_path(d, 1), weights_only=False)["policy"] for d in (whole, resumed))
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a if isinstance(final_a[k], torch.Tensor))
+
+
+def test_a_run_refuses_to_continue_on_demos_whose_content_changed(data: Path, tmp_path: Path):
+    """Demos made again under the run's data path must be the ones it began on, or it stops."""
+    import h5py
+
+    from t2s.data.hdf5 import find_demo_files
+
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    out = tmp_path / "run"
+    start_run(_request(copy, out, "sequential"))
+    LifelongRun.open(out)  # the same demos: it continues
+    with h5py.File(find_demo_files(copy)[0], "r+") as file:  # one action of one demo, changed
+        file["data/demo_0/actions"][0, 0] += 0.5
+    build_features(copy)
+    with pytest.raises(T2SError, match="whose content differs") as refused:
+        LifelongRun.open(out)
+    assert str(copy) in str(refused.value) and "another --out" in str(refused.value)
 
 
 @pytest.mark.slow

@@ -169,6 +169,7 @@ class LifelongRun:
                                "or give another --out")
         config = RunConfig.from_dict(results.config)
         features = _task_features(results.suite, results.task_ids, Path(results.data), config)
+        _refuse_other_demos(out, results, features)
         run = cls(out, results, features, events, evaluator, video)
         run._resumed = True
         return run
@@ -386,6 +387,25 @@ def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfi
         raise T2SError(f"the demos of these tasks were rendered with different profiles {sorted(profiles)}; "
                        "one run evaluates with one render profile: regenerate them with one --render-profile")
     return features
+
+
+def _refuse_other_demos(out: Path, results: RunResults, features: dict[int, TaskFeatures]) -> None:
+    """A run continues only on the demos it began with.
+
+    The data directory is found again by its path, and demos made again there (another
+    processor, another commit of the generator, another seed) can differ in content: the
+    rest of the run would then learn and be evaluated on other demos than its first tasks
+    were, and its numbers would mix two datasets. Demos made again with the same content
+    pass (``DemoFile.content_sha256`` ignores paths and provenance).
+    """
+    for k, stored in enumerate(results.features):
+        began, found = stored.get("source_content_sha256"), features[k].meta.get("source_content_sha256")
+        if began and found and began != found:  # None: a run or cache from before content hashes
+            raise T2SError(
+                f"{out} was started on demos of task {k + 1} ({features[k].instruction!r}) whose content differs from "
+                f"those now under {results.data} (content sha256 {began[:12]}… then, {found[:12]}… now): "
+                "the demos were made again or changed. Restore the demos the run began with, or start the "
+                "run again on these with another --out")
 
 
 def _load_checkpoint(path: Path) -> dict[str, Any]:
