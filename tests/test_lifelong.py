@@ -12,6 +12,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import h5py
 import pytest
 import torch
 
@@ -19,6 +20,7 @@ from conftest import SMALL_SIZE, SMALL_SUITE, SMALL_TASK, run_cli, video_frames
 from t2s import T2SError
 from t2s.data.features import Encoders, build_features
 from t2s.data.generate import DatasetSpec
+from t2s.data.hdf5 import find_demo_files
 from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RESULTS_FILE, RunResults
@@ -295,10 +297,6 @@ def _assert_same_run(whole: Path, resumed: Path) -> None:
 
 def test_a_run_refuses_to_continue_on_demos_whose_content_changed(data: Path, tmp_path: Path):
     """Demos made again under the run's data path must be the ones it began on, or it stops."""
-    import h5py
-
-    from t2s.data.hdf5 import find_demo_files
-
     copy = tmp_path / "data"
     shutil.copytree(data, copy)
     out = tmp_path / "run"
