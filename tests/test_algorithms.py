@@ -24,7 +24,7 @@ from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.algorithms.m2distill import M2Distill
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RunResults
-from t2s.lifelong.runner import Events, LifelongRun, RunRequest, checkpoint_path, request_differences
+from t2s.lifelong.runner import Events, LifelongRun, RunRequest, checkpoint_path, partial_path, request_differences
 from t2s.lifelong.trainer import train_task
 from t2s.models.heads import GMMHead
 from t2s.seeding import stream_rng, stream_seed
@@ -40,8 +40,10 @@ def data(small_demos: Path) -> Path:
 
 
 def _request(data: Path, out: Path, algo: str) -> RunRequest:
-    config = profile("smoke").with_overrides(train={"epochs": 2}, eval={"episodes": EPISODES, "every": 1},
-                                             policy={"head": "mse"})
+    # Input noise and dropout on, as the laptop profile trains: a step draws from torch's generator too.
+    config = profile("smoke").with_overrides(train={"epochs": 2, "feature_noise": 0.1, "proprio_noise": 0.1},
+                                             eval={"episodes": EPISODES, "every": 1},
+                                             policy={"head": "mse", "dropout": 0.1})
     return RunRequest(SMALL_SUITE, algo, TASKS, data, out, config)
 
 
@@ -91,6 +93,57 @@ def test_a_run_cut_at_any_evaluation_resumes_to_the_uninterrupted_run(data: Path
         last = len(whole.results.task_ids) - 1
         assert _same_state(torch.load(checkpoint_path(out, last), weights_only=False),
                            torch.load(checkpoint_path(whole.out, last), weights_only=False))
+
+
+def _cut_inside_the_last_stage(data: Path, out: Path, algo: str) -> LifelongRun:
+    """A run stopped at its last stage's epoch 2 as a kill would stop it: epoch 1's progress
+    saved (the smoke profile saves after every epoch), epoch 2 trained but not saved."""
+    whole_plan = algorithm_class(algo)(_request(data, out, algo).config, len(TASKS)).plan(len(TASKS))
+    last = len(whole_plan) - 1
+
+    def cut(stage: int, stats) -> None:
+        if stage == last and stats.epoch == 2:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        LifelongRun.start(_request(data, out, algo), Events(epoch_done=cut), evaluator=HashEvaluator()).run()
+    assert partial_path(out, whole_plan[last].row).is_file()
+    return LifelongRun.open(out, evaluator=HashEvaluator())
+
+
+def _losses(results: RunResults) -> list[list[float]]:
+    return [[epoch["loss"] for epoch in task] for task in results.train]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_a_task_cut_short_inside_its_epochs_goes_on_from_its_last_saved_epoch_as_if_never_stopped(
+        data: Path, tmp_path: Path, whole_runs, algo: str):
+    whole, out = whole_runs[algo], tmp_path / "cut"
+    run = _cut_inside_the_last_stage(data, out, algo)
+    trained: list[tuple[int, int]] = []
+    run.events = Events(epoch_done=lambda stage, stats: trained.append((stage, stats.epoch)))
+    resumed = run.run()
+    last = len(run.plan) - 1
+    assert trained[0] == (last, 2)  # epoch 1 was not trained again (PackNet's retraining epochs follow)
+    assert _losses(resumed) == _losses(whole.results)  # every step as the uninterrupted run took it
+    assert _outcomes(resumed) == _outcomes(whole.results)
+    k = run.plan[last].row
+    assert _same_state(torch.load(checkpoint_path(out, k), weights_only=False),
+                       torch.load(checkpoint_path(whole.out, k), weights_only=False))
+    assert not partial_path(out, k).exists()
+
+
+def test_an_unreadable_saved_epoch_is_set_aside_and_its_task_trains_again_from_its_start(
+        data: Path, tmp_path: Path, whole_runs):
+    whole, out = whole_runs["er"], tmp_path / "cut"
+    run = _cut_inside_the_last_stage(data, out, "er")
+    partial_path(out, len(TASKS) - 1).write_bytes(b"cut off mid-write")
+    warnings: list[str] = []
+    run = LifelongRun.open(out, Events(warned=warnings.append), evaluator=HashEvaluator())
+    resumed = run.run()
+    assert any("trains again from its start" in w for w in warnings), warnings
+    assert _losses(resumed) == _losses(whole.results)
+    assert _outcomes(resumed) == _outcomes(whole.results)
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))
@@ -209,7 +262,8 @@ def test_ewc_penalty_is_lambda_times_the_fisher_weighted_squared_distance_withou
 
 def test_ewc_fisher_is_one_full_pass_over_the_task_folded_online(data: Path, tmp_path: Path):
     # chunks of 2 actions: the likelihood scale counts one action's 7 entries, not the chunk's 14
-    run = _short_run(data, tmp_path / "run", "ewc", policy={"chunk": 2})
+    run = _short_run(data, tmp_path / "run", "ewc", policy={"chunk": 2, "dropout": 0.0},
+                     train={"feature_noise": 0.0, "proprio_noise": 0.0})
     config = run.config
 
     def full_pass(k: int) -> tuple[dict[str, torch.Tensor], dict]:
@@ -224,7 +278,7 @@ def test_ewc_fisher_is_one_full_pass_over_the_task_folded_online(data: Path, tmp
         batches = seen = 0
         losses = 0.0
         policy.train()
-        torch.manual_seed(stream_seed(config.seed, "ewc.fisher", k))  # no noise or dropout in this profile: no draws
+        torch.manual_seed(stream_seed(config.seed, "ewc.fisher", k))  # no noise or dropout in this run: no draws
         for batch in windows.batches(config.train.batch_size, rng):
             policy.zero_grad(set_to_none=True)
             loss = policy.loss(batch, k)

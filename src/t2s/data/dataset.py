@@ -64,11 +64,18 @@ class WindowDataset:
     def batches(self, batch_size: int, rng: np.random.Generator,
                 drop_last: bool = False) -> Iterator[dict[str, Tensor]]:
         """One epoch: every window once, in an order drawn from ``rng``."""
+        for rows, views in self.batch_rows(batch_size, rng, drop_last):
+            yield self.gather(rows, views)
+
+    def batch_rows(self, batch_size: int, rng: np.random.Generator,
+                   drop_last: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+        """``batches``' draws without the batches: each batch's rows and views, so a stream
+        can be wound forward to where a resumed run left it without gathering what it skips."""
         order = rng.permutation(len(self))
         stop = len(order) - (len(order) % batch_size if drop_last else 0)
         for first in range(0, stop, batch_size):
             rows = order[first : first + batch_size]
-            yield self.gather(rows, self._draw_views(len(rows), rng))
+            yield rows, self._draw_views(len(rows), rng)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, Tensor]:
         """One batch drawn with replacement (replay memories)."""

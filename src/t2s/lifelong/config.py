@@ -36,6 +36,16 @@ class TrainConfig:
     # from one of this many augmented views of its frames, or from the clean ones, drawn
     # uniformly; the cache must hold them (`t2s features build --views N`). 0: clean frames only.
     feature_views: int = 0
+    # While a task trains, save its progress (the epoch's weights, the optimiser, the random
+    # streams: ``checkpoints/task_K.partial.pt``) after an epoch once this many minutes have
+    # passed since the last save; a task cut short goes on from there. 0: after every epoch.
+    # Results do not depend on it.
+    checkpoint_minutes: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.checkpoint_minutes < 0:
+            raise T2SError(f"train.checkpoint_minutes={self.checkpoint_minutes}: give minutes ≥ 0 "
+                           "(0: save a task's progress after every epoch)")
 
 
 LIBERO_INIT_STATES = 50  # evaluation init states per task, in every suite
@@ -167,5 +177,6 @@ PROFILES: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
                           "feature_noise": 0.1, "proprio_noise": 0.2},
                {"episodes": 10, "every": 60}),
     # CI: seconds per task; numbers mean nothing, every code path runs.
-    "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3}, {"episodes": 2, "max_steps": 20, "every": 1}),
+    "smoke": ("test", {"epochs": 2, "batch_size": 8, "lr": 1e-3, "checkpoint_minutes": 0},
+              {"episodes": 2, "max_steps": 20, "every": 1}),
 }

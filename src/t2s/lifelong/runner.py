@@ -19,13 +19,18 @@ evaluated (results.json then counts it in ``trained_tasks``), and task k counts 
 once its row is complete; so ``resume`` restarts either at a task boundary or inside a row,
 with the row's remaining evaluations, in both cases with exactly the state an uninterrupted
 run had there — a long row cut short costs neither its training nor its finished
-evaluations. Every random draw derives from (seed, task[, epoch, evaluated task]), never from
-how many draws came before, so a resumed run repeats the uninterrupted one.
+evaluations. While task k trains, ``RUN/checkpoints/task_<k>.partial.pt`` keeps its last
+epoch's weights and the training loop's state (at most every ``train.checkpoint_minutes``),
+so a task cut short inside its epochs goes on from there, again as if never stopped; the
+file goes once the task's checkpoint is written. Every other random draw derives from (seed,
+task[, epoch, evaluated task]), never from how many draws came before, so a resumed run
+repeats the uninterrupted one.
 """
 
 from __future__ import annotations
 
 import hashlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -43,7 +48,7 @@ from t2s.lifelong.algorithms import Stage, algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.evaluation import EvalJob, Evaluator, RolloutEvaluator
 from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
-from t2s.lifelong.trainer import EpochStats, train_task
+from t2s.lifelong.trainer import EpochStats, TrainProgress, train_task
 from t2s.provenance import provenance
 from t2s.seeding import stream_rng, stream_seed
 from t2s.threads import torch_threads
@@ -90,6 +95,11 @@ def checkpoint_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.pt"
 
 
+def partial_path(out: Path, k: int) -> Path:
+    """Task k's training so far, while it trains (the module doc)."""
+    return Path(out) / CHECKPOINTS / f"task_{k}.partial.pt"
+
+
 def find_task_features(data: Path, suite: str, task_id: int, vision_form: VisualForm, views: int = 0) -> TaskFeatures:
     """The cached features of (suite, task) among the demo files under ``data``."""
     found = [f for f in load_features(data, vision_form=vision_form, views=views)
@@ -127,6 +137,8 @@ class LifelongRun:
         self.evaluator = evaluator or RolloutEvaluator(results.suite, features, self.config,
                                                        self.out / VIDEOS if video else None)
         self._resumed = False
+        self._partial: dict[str, Any] | None = None  # the next stage's training state, if it was cut short
+        self._partial_row = -1
 
     # -- making one ----------------------------------------------------------------------
     @classmethod
@@ -195,7 +207,7 @@ class LifelongRun:
                     if stage.row < self.results.trained_tasks:
                         self.events.task_started(s, len(self.plan), f"{self._describe(stage)} {RESUMED_ROW}")
                     else:
-                        self.events.task_started(s, len(self.plan), self._describe(stage))
+                        self.events.task_started(s, len(self.plan), self._describe(stage) + self._resumed_epochs())
                         self._train(s, stage, evaluate=True)
                     self._evaluate_row(stage)
         finally:
@@ -241,6 +253,9 @@ class LifelongRun:
             self.events.warned(message)
         results.save(self.out)  # a new run's first file; a resumed one gains what newer code records
         self._load_trained()
+        for stage in self.plan:  # left by a stage cut short right after its checkpoint was written
+            if stage.row < results.trained_tasks:
+                partial_path(self.out, stage.row).unlink(missing_ok=True)
 
     def _load_trained(self) -> None:
         """The state after the last trained stage; a stage cut short while training is trained again."""
@@ -249,8 +264,34 @@ class LifelongRun:
         trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
         if trained:
             self.algo.load_state_dict(_load_checkpoint(checkpoint_path(self.out, trained - 1)))
-        results.evaluations = [e for e in results.evaluations if e.after_task < trained]
+        self._partial = self._load_partial(trained)
+        done = self._partial["progress"].epochs[-1].epoch if self._partial else -1
+        results.evaluations = [e for e in results.evaluations if e.after_task < trained
+                               or (e.after_task == self._partial_row and e.epoch is not None and e.epoch <= done)]
         results.train = results.train[:sum(stage.row < trained for stage in self.plan)]
+
+    def _load_partial(self, trained: int) -> dict[str, Any] | None:
+        """The training state the next stage to train saved before it was cut short, if any
+        (one that cannot be read is set aside with a warning: the stage trains from its start)."""
+        stage = next((s for s, st in enumerate(self.plan) if st.row >= trained), None)
+        self._partial_row = -1 if stage is None else self.plan[stage].row
+        path = partial_path(self.out, self._partial_row)
+        if stage is None or not path.is_file():
+            return None
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+            if state["stage"] != stage:
+                raise ValueError(f"it is stage {state['stage']}'s, not stage {stage}'s")
+            state["progress"] = TrainProgress.from_dict(state["progress"])
+        except Exception as err:  # truncation, foreign pickles, another layout
+            self.events.warned(f"cannot read {path} ({err}): task {self._partial_row + 1} trains again from its start")
+            return None
+        return state
+
+    def _resumed_epochs(self) -> str:
+        if self._partial is None:
+            return ""
+        return f" (goes on after epoch {self._partial['progress'].epochs[-1].epoch}, where it was cut short)"
 
     def _describe(self, stage: Stage) -> str:
         if len(stage.trains) == 1:
@@ -258,7 +299,8 @@ class LifelongRun:
         return f"all {len(stage.trains)} tasks at once"
 
     def _train(self, s: int, stage: Stage, evaluate: bool) -> None:
-        """Train stage s, then checkpoint it (before its row is evaluated: see the module doc).
+        """Train stage s (from its last saved epoch, if it was cut short inside them), then
+        checkpoint it (before its row is evaluated: see the module doc).
 
         A stage of one task evaluates that task while it trains; a joint stage (multitask)
         has no current task to follow and trains as task ``stage.row``.
@@ -273,6 +315,11 @@ class LifelongRun:
                              views=config.train.feature_views)
         when = eval_epochs(config) if evaluate and len(stage.trains) == 1 else set()
         best: list[tuple[float, dict]] = []  # LIBERO's rule: the strictly best evaluation's weights
+        partial, self._partial = self._partial, None
+        if partial is not None:
+            algo.restore(partial["weights"])
+            algo.load_training_state(partial["algorithm"])
+            best = partial["best"]
 
         def evaluate_epoch(epoch: int) -> None:
             evaluation = self._record(self._evaluate(k, epoch, k))
@@ -284,10 +331,22 @@ class LifelongRun:
             if stats.epoch in when:
                 evaluate_epoch(stats.epoch)
 
-        if 0 in when:
+        saved = time.monotonic()
+
+        def checkpoint(progress: TrainProgress) -> None:
+            nonlocal saved
+            if time.monotonic() - saved < 60 * config.train.checkpoint_minutes:
+                return
+            with atomic_path(partial_path(self.out, k)) as tmp:
+                torch.save({"stage": s, "progress": progress.to_dict(), "weights": algo.snapshot(), "best": best,
+                            "algorithm": algo.training_state()}, tmp)
+            saved = time.monotonic()
+
+        if 0 in when and partial is None:
             evaluate_epoch(0)
         stats = train_task(algo.policy, k, data, config.train, stream_rng(config.seed, "train.batches", s), after_epoch,
-                           algo.step_loss(k), algo.after_step)
+                           algo.step_loss(k), algo.after_step, checkpoint=checkpoint,
+                           resume=partial["progress"] if partial else None)
         if best:
             algo.restore(best[0][1])
         algo.epoch_done = lambda epoch: self.events.epoch_done(s, epoch)
@@ -298,6 +357,7 @@ class LifelongRun:
         self.results.train.append([vars(epoch) for epoch in stats])
         self.results.trained_tasks = k + 1
         self.results.save(self.out)
+        partial_path(self.out, k).unlink(missing_ok=True)
 
     def _evaluate_row(self, stage: Stage) -> None:
         """The evaluations of the stage's row not yet stored, then the stage counts as finished."""

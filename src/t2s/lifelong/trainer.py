@@ -4,16 +4,18 @@ Per task a fresh AdamW over exactly what the policy says the task may change
 (``trainable_parameters``), a cosine schedule to ``lr_min`` over the task's steps, gradient
 clipping, dropout on. ``step_loss`` lets an algorithm say what a step minimises (EWC's
 penalty added, a replay batch's loss, a distillation on the step's batch) without another
-copy of this loop.
+copy of this loop. ``checkpoint`` hands out a :class:`TrainProgress` after every epoch and
+``resume`` takes one back, so a task cut short goes on from its last saved epoch exactly as
+if it had never stopped.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -36,6 +38,26 @@ class EpochStats:
     loss: float
     seconds: float
     samples: int
+
+
+@dataclass
+class TrainProgress:
+    """Where ``train_task`` stands after an epoch, besides the weights: what it needs to go on
+    as the uninterrupted loop would (the optimiser's moments, the schedule's step, both random
+    streams a step draws from)."""
+
+    epochs: list[EpochStats]
+    optimizer: dict[str, Any]
+    schedule: dict[str, Any]
+    batch_rng: Mapping[str, Any]  # the numpy generator's state: the batch order
+    torch_rng: Tensor  # torch's global generator: dropout and input noise
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**vars(self), "epochs": [asdict(e) for e in self.epochs]}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainProgress:
+        return cls(**{**data, "epochs": [EpochStats(**e) for e in data["epochs"]]})
 
 
 def make_optimizer(params: list[nn.Parameter], config: TrainConfig, total_steps: int):
@@ -72,6 +94,8 @@ def train_task(
     step_loss: StepLoss | None = None,
     after_step: Callable[[], None] | None = None,
     progress: Callable[[EpochStats], None] | None = None,
+    checkpoint: Callable[[TrainProgress], None] | None = None,
+    resume: TrainProgress | None = None,
 ) -> list[EpochStats]:
     """Train ``policy`` on task ``task`` for ``config.epochs`` epochs; one stats row per epoch.
 
@@ -79,14 +103,22 @@ def train_task(
     ``after_epoch`` runs after each epoch (evaluation, checkpoints); ``progress`` too, for
     display. ``after_step`` runs after each optimiser step (PackNet restores frozen weights).
     The batch order comes from ``rng`` alone, so a seed fixes the whole run.
+    ``checkpoint`` gets the loop's state after each epoch (after ``after_epoch``); ``resume``,
+    one such state with the policy's weights of that epoch loaded, goes on from the next.
     """
     params = [p for p in policy.trainable_parameters() if p.requires_grad]
     per_epoch = math.ceil(len(data) / config.batch_size)
     optimizer, schedule = make_optimizer(params, config, per_epoch * config.epochs)
     step_loss = step_loss or (lambda batch: policy.loss(batch, task))
-    history = []
+    history: list[EpochStats] = []
+    if resume is not None:
+        history = list(resume.epochs)
+        optimizer.load_state_dict(resume.optimizer)
+        schedule.load_state_dict(resume.schedule)
+        rng.bit_generator.state = resume.batch_rng
+        torch.set_rng_state(resume.torch_rng)
     with torch_threads(config.threads), flush_denormals():
-        for epoch in range(1, config.epochs + 1):
+        for epoch in range(len(history) + 1, config.epochs + 1):
             policy.train()
             start, total, count = time.perf_counter(), 0.0, 0
             for batch in data.batches(config.batch_size, rng):
@@ -107,4 +139,7 @@ def train_task(
                 progress(stats)
             if after_epoch:
                 after_epoch(stats)
+            if checkpoint:
+                checkpoint(TrainProgress(list(history), optimizer.state_dict(), schedule.state_dict(),
+                                         rng.bit_generator.state, torch.get_rng_state()))
     return history

@@ -19,7 +19,9 @@ evaluations, checkpoints, resume — and asks the algorithm for its plan and its
                                 later tasks' weights), and so ``fingerprint(j)``: equal ones let
                                 the run copy an evaluation instead of repeating it
 
-Everything that must survive a resume lives in ``state_dict``. A new algorithm is one
+Everything that must survive a resume lives in ``state_dict``; a task cut short inside its
+epochs also needs what an algorithm's own streams drew so far (``training_state``: ER's
+replay position), and its weights of that epoch (``snapshot``). A new algorithm is one
 file: subclass :class:`Algorithm` (or :class:`~t2s.lifelong.algorithms.sequential.Sequential`
 to build on plain fine-tuning of the ``nn.Linear`` twin), decorate it with
 ``@register("name")`` and import it in ``algorithms/__init__.py`` (or pass
@@ -177,6 +179,14 @@ class Algorithm(abc.ABC):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
+
+    def training_state(self) -> dict[str, Any]:
+        """While a task trains, what its steps have drawn from streams of the algorithm's own
+        (a resumed epoch goes on where they stood); none by default."""
+        return {}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """``training_state`` back, after ``start_task`` and before ``step_loss`` of the task."""
 
     def snapshot(self) -> dict[str, Tensor]:
         """The parameters, copied (the runner keeps the best epoch's under LIBERO's rule)."""

@@ -55,6 +55,8 @@ class ExperienceReplay(Sequential):
         if int(self.options["n_memories"]) < 1:
             raise T2SError(f"er's n_memories must be at least 1, not {self.options['n_memories']!r}")
         self.kept: dict[int, np.ndarray] = {}  # finished task -> its remembered window rows
+        self.replayed = 0  # replay batches drawn while the current task trains
+        self._resume_at = 0  # how many of them a task resumed inside its epochs had drawn
 
     def extra_loss(self, k: int) -> ExtraLoss | None:
         if not self.kept:
@@ -68,12 +70,24 @@ class ExperienceReplay(Sequential):
             {t: self.features[t] for t in self.kept}, self.config.policy.history, self.config.policy.chunk,
             index=np.concatenate([self.kept[t] for t in sorted(self.kept)]), views=self.config.train.feature_views,
         )
-        # Task k's replay stream: a resumed run (which retrains task k from its start) repeats it.
+        # Task k's replay stream: a task resumed inside its epochs winds it forward past the
+        # batches it had drawn before it stopped (``load_training_state``).
         rng = stream_rng(self.config.seed, "er.replay", k)
-        train = self.config.train
+        train, skip = self.config.train, self._resume_at
+        self.replayed, self._resume_at = skip, 0
         while True:
-            for batch in memory.batches(train.batch_size, rng):
-                yield perturb(batch, self.policy, train)
+            for rows, views in memory.batch_rows(train.batch_size, rng):
+                if skip:
+                    skip -= 1
+                    continue
+                self.replayed += 1
+                yield perturb(memory.gather(rows, views), self.policy, train)
+
+    def training_state(self) -> dict:
+        return {"replayed": self.replayed}
+
+    def load_training_state(self, state: dict) -> None:
+        self._resume_at = int(state["replayed"])
 
     def end_task(self, k: int, data: WindowDataset) -> None:
         own = data.index[data.index[:, 0] == k]  # in demo order, each demo's windows in step order
