@@ -37,7 +37,7 @@ class TrainConfig:
     # uniformly; the cache must hold them (`t2s features build --views N`). 0: clean frames only.
     feature_views: int = 0
     # While a task trains, save its progress (the epoch's weights, the optimiser, the random
-    # streams: ``checkpoints/task_K.partial.pt``) after an epoch once this many minutes have
+    # streams: `checkpoints/task_K.partial.pt`) after an epoch once this many minutes have
     # passed since the last save; a task cut short goes on from there. 0: after every epoch.
     # Results do not depend on it.
     checkpoint_minutes: float = 5.0
