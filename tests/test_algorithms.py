@@ -136,7 +136,7 @@ def test_a_task_cut_short_inside_its_epochs_goes_on_from_its_last_saved_epoch_as
 def test_an_unreadable_saved_epoch_is_set_aside_and_its_task_trains_again_from_its_start(
         data: Path, tmp_path: Path, whole_runs):
     whole, out = whole_runs["er"], tmp_path / "cut"
-    run = _cut_inside_the_last_stage(data, out, "er")
+    _cut_inside_the_last_stage(data, out, "er")
     partial_path(out, len(TASKS) - 1).write_bytes(b"cut off mid-write")
     warnings: list[str] = []
     run = LifelongRun.open(out, Events(warned=warnings.append), evaluator=HashEvaluator())

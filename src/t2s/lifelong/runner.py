@@ -138,7 +138,6 @@ class LifelongRun:
                                                        self.out / VIDEOS if video else None)
         self._resumed = False
         self._partial: dict[str, Any] | None = None  # the next stage's training state, if it was cut short
-        self._partial_row = -1
 
     # -- making one ----------------------------------------------------------------------
     @classmethod
@@ -258,25 +257,27 @@ class LifelongRun:
                 partial_path(self.out, stage.row).unlink(missing_ok=True)
 
     def _load_trained(self) -> None:
-        """The state after the last trained stage; a stage cut short while training is trained again."""
+        """The state after the last trained stage, and the next stage's saved epoch if it was
+        cut short while training (its evaluations after that epoch are dropped)."""
         results = self.results
         # Runs from before trained_tasks existed count only finished tasks.
         trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
         if trained:
             self.algo.load_state_dict(_load_checkpoint(checkpoint_path(self.out, trained - 1)))
-        self._partial = self._load_partial(trained)
-        done = self._partial["progress"].epochs[-1].epoch if self._partial else -1
+        stage = next((s for s, st in enumerate(self.plan) if st.row >= trained), None)
+        self._partial = None if stage is None else self._load_partial(stage)
+        row = -1 if stage is None or self._partial is None else self.plan[stage].row
+        done = -1 if self._partial is None else self._partial["progress"].last_epoch
         results.evaluations = [e for e in results.evaluations if e.after_task < trained
-                               or (e.after_task == self._partial_row and e.epoch is not None and e.epoch <= done)]
+                               or (e.after_task == row and e.epoch is not None and e.epoch <= done)]
         results.train = results.train[:sum(stage.row < trained for stage in self.plan)]
 
-    def _load_partial(self, trained: int) -> dict[str, Any] | None:
-        """The training state the next stage to train saved before it was cut short, if any
-        (one that cannot be read is set aside with a warning: the stage trains from its start)."""
-        stage = next((s for s, st in enumerate(self.plan) if st.row >= trained), None)
-        self._partial_row = -1 if stage is None else self.plan[stage].row
-        path = partial_path(self.out, self._partial_row)
-        if stage is None or not path.is_file():
+    def _load_partial(self, stage: int) -> dict[str, Any] | None:
+        """The training state stage ``stage`` saved before it was cut short, if any (one that
+        cannot be read is set aside with a warning: the stage trains from its start)."""
+        row = self.plan[stage].row
+        path = partial_path(self.out, row)
+        if not path.is_file():
             return None
         try:
             state = torch.load(path, map_location="cpu", weights_only=False)
@@ -284,14 +285,14 @@ class LifelongRun:
                 raise ValueError(f"it is stage {state['stage']}'s, not stage {stage}'s")
             state["progress"] = TrainProgress.from_dict(state["progress"])
         except Exception as err:  # truncation, foreign pickles, another layout
-            self.events.warned(f"cannot read {path} ({err}): task {self._partial_row + 1} trains again from its start")
+            self.events.warned(f"cannot read {path} ({err}): task {row + 1} trains again from its start")
             return None
         return state
 
     def _resumed_epochs(self) -> str:
         if self._partial is None:
             return ""
-        return f" (goes on after epoch {self._partial['progress'].epochs[-1].epoch}, where it was cut short)"
+        return f" (goes on after epoch {self._partial['progress'].last_epoch}, where it was cut short)"
 
     def _describe(self, stage: Stage) -> str:
         if len(stage.trains) == 1:

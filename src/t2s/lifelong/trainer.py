@@ -52,6 +52,10 @@ class TrainProgress:
     batch_rng: Mapping[str, Any]  # the numpy generator's state: the batch order
     torch_rng: Tensor  # torch's global generator: dropout and input noise
 
+    @property
+    def last_epoch(self) -> int:
+        return self.epochs[-1].epoch
+
     def to_dict(self) -> dict[str, Any]:
         return {**vars(self), "epochs": [asdict(e) for e in self.epochs]}
 
