@@ -24,7 +24,15 @@ from t2s.lifelong.algorithms import ALGORITHMS, algorithm_class
 from t2s.lifelong.algorithms.m2distill import M2Distill
 from t2s.lifelong.config import profile
 from t2s.lifelong.results import RunResults
-from t2s.lifelong.runner import Events, LifelongRun, RunRequest, checkpoint_path, partial_path, request_differences
+from t2s.lifelong.runner import (
+    Events,
+    LifelongRun,
+    RunRequest,
+    checkpoint_path,
+    partial_path,
+    request_differences,
+    saved_epoch,
+)
 from t2s.lifelong.trainer import train_task
 from t2s.models.heads import GMMHead
 from t2s.seeding import stream_rng, stream_seed
@@ -120,10 +128,11 @@ def test_a_task_cut_short_inside_its_epochs_goes_on_from_its_last_saved_epoch_as
         data: Path, tmp_path: Path, whole_runs, algo: str):
     whole, out = whole_runs[algo], tmp_path / "cut"
     run = _cut_inside_the_last_stage(data, out, algo)
+    last = len(run.plan) - 1
+    assert saved_epoch(out) == (run.plan[last].row, 1)  # what `t2s sweep status` shows of it
     trained: list[tuple[int, int]] = []
     run.events = Events(epoch_done=lambda stage, stats: trained.append((stage, stats.epoch)))
     resumed = run.run()
-    last = len(run.plan) - 1
     assert trained[0] == (last, 2)  # epoch 1 was not trained again (PackNet's retraining epochs follow)
     assert _losses(resumed) == _losses(whole.results)  # every step as the uninterrupted run took it
     assert _outcomes(resumed) == _outcomes(whole.results)
@@ -144,6 +153,21 @@ def test_an_unreadable_saved_epoch_is_set_aside_and_its_task_trains_again_from_i
     assert any("trains again from its start" in w for w in warnings), warnings
     assert _losses(resumed) == _losses(whole.results)
     assert _outcomes(resumed) == _outcomes(whole.results)
+
+
+def test_evaluating_a_run_cut_short_inside_a_task_leaves_that_task_s_saved_epoch_alone(
+        data: Path, tmp_path: Path, whole_runs):
+    """`t2s eval` rolls out the last trained stage: the next stage's saved epoch is neither
+    read (no warning for one that cannot be) nor set aside, so the run still goes on from it."""
+    out = tmp_path / "cut"
+    _cut_inside_the_last_stage(data, out, "er")
+    saved = partial_path(out, len(TASKS) - 1)
+    saved.write_bytes(b"cut off mid-write")
+    warnings: list[str] = []
+    run = LifelongRun.open(out, Events(warned=warnings.append), evaluator=HashEvaluator())
+    episodes, _ = run.roll_out(0, episodes=1)
+    assert len(episodes) == 1 and warnings == []
+    assert saved.read_bytes() == b"cut off mid-write"
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))

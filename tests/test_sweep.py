@@ -149,6 +149,20 @@ def test_a_cell_holding_a_run_with_other_settings_is_never_continued_nor_reporte
     assert finished_runs(tmp_path) == [tmp_path / same.name]
 
 
+def test_status_says_how_far_the_unfinished_task_of_a_partial_cell_is(tmp_path: Path):
+    from t2s.lifelong.sweep import SweepSpec, cell_status, open_sweep
+
+    spec = open_sweep(tmp_path, SweepSpec(suites=[SMALL_SUITE], algos=["sequential"], seeds=[0],
+                                          profile="smoke", tasks=str(SMALL_TASK), data={SMALL_SUITE: "data"}))
+    cell = spec.cells()[0]
+    _stored_run(spec, cell, tmp_path)
+    run = RunResults.load(tmp_path / cell.name)
+    run.finished_tasks, run.trained_tasks, run.evaluations = 0, 1, []  # trained, killed before its row
+    run.save(tmp_path / cell.name)
+    status = cell_status(spec, tmp_path, cell)
+    assert status.state == "partial" and status.now == "task 1: trained, 0/1 of its row evaluated"
+
+
 def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():
     from t2s.lifelong.config import profile
 

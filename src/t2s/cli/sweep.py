@@ -117,11 +117,11 @@ def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
 def print_status(statuses) -> None:
     table = Table(title="sweep cells")
     table.add_column("cell", no_wrap=True)
-    for column in ("state", "tasks done", "evaluations", "hours", "reason"):
+    for column in ("state", "tasks done", "unfinished task", "evaluations", "hours", "reason"):
         table.add_column(column)
     for s in statuses:
-        table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", str(s.evaluations),
-                      f"{s.hours:.1f}" if s.tasks else "", s.reason)
+        table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", s.now,
+                      str(s.evaluations), f"{s.hours:.1f}" if s.tasks else "", s.reason)
     print_table(table)
     counts = {state: sum(s.state == state for s in statuses)
               for state in ("done", "running", "failed", "mismatched", "partial", "pending")}

@@ -100,6 +100,18 @@ def partial_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.partial.pt"
 
 
+def saved_epoch(out: Path) -> tuple[int, int] | None:
+    """(task index, its last saved epoch) of the task training or cut short in run ``out``,
+    read from its saved epoch; None while none is saved (or the one there cannot be read)."""
+    for path in sorted((Path(out) / CHECKPOINTS).glob("task_*.partial.pt")):
+        try:
+            progress = TrainProgress.from_dict(torch.load(path, map_location="cpu", weights_only=False)["progress"])
+        except Exception:  # being written, or truncated: the run itself warns when it reads it
+            continue
+        return int(path.name.split("_")[1].split(".")[0]), progress.last_epoch
+    return None
+
+
 def find_task_features(data: Path, suite: str, task_id: int, vision_form: VisualForm, views: int = 0) -> TaskFeatures:
     """The cached features of (suite, task) among the demo files under ``data``."""
     found = [f for f in load_features(data, vision_form=vision_form, views=views)
@@ -252,18 +264,23 @@ class LifelongRun:
             self.events.warned(message)
         results.save(self.out)  # a new run's first file; a resumed one gains what newer code records
         self._load_trained()
+        self._load_cut_short()
         for stage in self.plan:  # left by a stage cut short right after its checkpoint was written
             if stage.row < results.trained_tasks:
                 partial_path(self.out, stage.row).unlink(missing_ok=True)
 
     def _load_trained(self) -> None:
-        """The state after the last trained stage, and the next stage's saved epoch if it was
-        cut short while training (its evaluations after that epoch are dropped)."""
+        """The state after the last trained stage."""
         results = self.results
         # Runs from before trained_tasks existed count only finished tasks.
         trained = results.trained_tasks = max(results.trained_tasks, results.finished_tasks)
         if trained:
             self.algo.load_state_dict(_load_checkpoint(checkpoint_path(self.out, trained - 1)))
+
+    def _load_cut_short(self) -> None:
+        """The next stage's saved epoch if it was cut short while training: its evaluations
+        after that epoch are dropped, as are those of a stage cut short before saving one."""
+        results, trained = self.results, self.results.trained_tasks
         stage = next((s for s, st in enumerate(self.plan) if st.row >= trained), None)
         self._partial = None if stage is None else self._load_partial(stage)
         row = -1 if stage is None or self._partial is None else self.plan[stage].row

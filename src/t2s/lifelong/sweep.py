@@ -43,8 +43,9 @@ from typing import Any
 from t2s import T2SError
 from t2s.files import LOCK_FILE, write_text
 from t2s.lifelong.algorithms import algorithm_class
+from t2s.lifelong.config import RunConfig
 from t2s.lifelong.results import RESULTS_FILE, RunResults
-from t2s.lifelong.runner import RunRequest, request_differences
+from t2s.lifelong.runner import RunRequest, request_differences, saved_epoch
 
 SPEC_FILE, LOG_FILE, FAILED_FILE = "sweep.json", "log.txt", "failed.json"
 LOCK_WAIT_S = 120  # how long a retried cell waits for its lost attempt's process to let go
@@ -204,6 +205,7 @@ class CellStatus:
     evaluations: int = 0
     hours: float = 0.0  # training and rolled-out evaluation stored so far (``RunResults.time_ledger``)
     reason: str = ""
+    now: str = ""  # the unfinished task's stage: trained with its row left to evaluate, or its saved epoch
 
 
 def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
@@ -219,6 +221,7 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
         ledger = results.time_ledger()
         status.hours = (ledger["training_s"] + ledger["evaluation_s"]) / 3600
         status.state = "done" if results.finished_tasks == len(results.task_ids) else "partial"
+        status.now = _unfinished_task(run_dir, results) if status.state == "partial" else ""
         changed = request_differences(cell_request(spec, cell, out), results)
         if changed:
             status.state = "mismatched"
@@ -230,6 +233,18 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
         status.state, status.reason = "failed", json.loads((run_dir / FAILED_FILE).read_text())["reason"]
     return status
+
+
+def _unfinished_task(run_dir: Path, results: RunResults) -> str:
+    k = results.trained_tasks
+    if k > results.finished_tasks:
+        evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
+        return f"task {k}: trained, {len(evaluated)}/{k} of its row evaluated"
+    saved = saved_epoch(run_dir)
+    if saved is None:
+        return ""
+    epochs = RunConfig.from_dict(results.config).train.epochs
+    return f"task {saved[0] + 1}: epoch {saved[1]}/{epochs} saved"
 
 
 def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None = None, where: str = "") -> int:
