@@ -129,7 +129,7 @@ def test_a_task_cut_short_inside_its_epochs_goes_on_from_its_last_saved_epoch_as
     whole, out = whole_runs[algo], tmp_path / "cut"
     run = _cut_inside_the_last_stage(data, out, algo)
     last = len(run.plan) - 1
-    assert saved_epoch(out) == (run.plan[last].row, 1)  # what `t2s sweep status` shows of it
+    assert saved_epoch(out, len(TASKS)) == (run.plan[last].row, 1)  # what `t2s sweep status` shows of it
     trained: list[tuple[int, int]] = []
     run.events = Events(epoch_done=lambda stage, stats: trained.append((stage, stats.epoch)))
     resumed = run.run()

@@ -100,15 +100,18 @@ def partial_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.partial.pt"
 
 
-def saved_epoch(out: Path) -> tuple[int, int] | None:
-    """(task index, its last saved epoch) of the task training or cut short in run ``out``,
-    read from its saved epoch; None while none is saved (or the one there cannot be read)."""
-    for path in sorted((Path(out) / CHECKPOINTS).glob("task_*.partial.pt")):
+def saved_epoch(out: Path, tasks: int) -> tuple[int, int] | None:
+    """(task index, its last saved epoch) of the task training or cut short in run ``out`` of
+    ``tasks`` tasks; None while none is saved (or the one there cannot be read)."""
+    for k in range(tasks):
+        path = partial_path(out, k)
+        if not path.is_file():
+            continue
         try:
             progress = TrainProgress.from_dict(torch.load(path, map_location="cpu", weights_only=False)["progress"])
         except Exception:  # being written, or truncated: the run itself warns when it reads it
             continue
-        return int(path.name.split("_")[1].split(".")[0]), progress.last_epoch
+        return k, progress.last_epoch
     return None
 
 

@@ -221,13 +221,13 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
         ledger = results.time_ledger()
         status.hours = (ledger["training_s"] + ledger["evaluation_s"]) / 3600
         status.state = "done" if results.finished_tasks == len(results.task_ids) else "partial"
-        status.now = _unfinished_task(run_dir, results) if status.state == "partial" else ""
         changed = request_differences(cell_request(spec, cell, out), results)
         if changed:
             status.state = "mismatched"
             status.reason = (f"holds a run started with other settings ({'; '.join(changed)}, cell → stored): "
                              "move it away to run the cell")
             return status
+        status.now = _unfinished_task(run_dir, results) if status.state == "partial" else ""
     if status.state != "done" and is_running(run_dir):
         status.state = "running"
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
@@ -240,7 +240,7 @@ def _unfinished_task(run_dir: Path, results: RunResults) -> str:
     if k > results.finished_tasks:
         evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
         return f"task {k}: trained, {len(evaluated)}/{k} of its row evaluated"
-    saved = saved_epoch(run_dir)
+    saved = saved_epoch(run_dir, len(results.task_ids))
     if saved is None:
         return ""
     epochs = RunConfig.from_dict(results.config).train.epochs
