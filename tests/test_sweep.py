@@ -150,7 +150,12 @@ def test_a_cell_holding_a_run_with_other_settings_is_never_continued_nor_reporte
 
 
 def test_status_says_how_far_the_unfinished_task_of_a_partial_cell_is(tmp_path: Path):
+    import torch
+
+    from t2s.lifelong.config import RunConfig
+    from t2s.lifelong.runner import partial_path
     from t2s.lifelong.sweep import SweepSpec, cell_status, open_sweep
+    from t2s.lifelong.trainer import EpochStats, TrainProgress
 
     spec = open_sweep(tmp_path, SweepSpec(suites=[SMALL_SUITE], algos=["sequential"], seeds=[0],
                                           profile="smoke", tasks=str(SMALL_TASK), data={SMALL_SUITE: "data"}))
@@ -160,7 +165,14 @@ def test_status_says_how_far_the_unfinished_task_of_a_partial_cell_is(tmp_path: 
     run.finished_tasks, run.trained_tasks, run.evaluations = 0, 1, []  # trained, killed before its row
     run.save(tmp_path / cell.name)
     status = cell_status(spec, tmp_path, cell)
-    assert status.state == "partial" and status.now == "task 1: trained, 0/1 of its row evaluated"
+    assert status.state == "partial" and status.now == "task 1/1: trained, 0/1 of its row evaluated"
+    run.trained_tasks = 0  # cut short inside its training instead, after its epoch 3
+    run.save(tmp_path / cell.name)
+    progress = TrainProgress([EpochStats(e, 0.1, 1.0, 8) for e in (1, 2, 3)], {}, {}, {}, torch.get_rng_state())
+    partial_path(tmp_path / cell.name, 0).parent.mkdir(exist_ok=True)
+    torch.save({"progress": progress.to_dict()}, partial_path(tmp_path / cell.name, 0))
+    epochs = RunConfig.from_dict(run.config).train.epochs
+    assert cell_status(spec, tmp_path, cell).now == f"task 1/1: epoch 3/{epochs} saved"
 
 
 def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():

@@ -63,7 +63,7 @@ def progress_events():
 
     def epoch_done(k: int, stats) -> None:
         bar["epochs"].set_postfix(loss=f"{stats.loss:.3f}")
-        bar["epochs"].update(1)
+        bar["epochs"].update(stats.epoch - bar["epochs"].n)  # a resumed task's bar starts where it was cut short
 
     def evaluated(e) -> None:
         when = f"epoch {e.epoch}" if e.epoch is not None else "after the task"

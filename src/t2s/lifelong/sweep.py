@@ -236,15 +236,17 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
 
 
 def _unfinished_task(run_dir: Path, results: RunResults) -> str:
+    """Where a partial cell's unfinished task stands, as ``t2s run`` counts it: "task k/m" is
+    the k-th of the run's m tasks (a one-task cell of suite task 3 is at task 1/1)."""
     k = results.trained_tasks
     if k > results.finished_tasks:
         evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
-        return f"task {k}: trained, {len(evaluated)}/{k} of its row evaluated"
+        return f"task {k}/{len(results.task_ids)}: trained, {len(evaluated)}/{k} of its row evaluated"
     saved = saved_epoch(run_dir, len(results.task_ids))
     if saved is None:
         return ""
     epochs = RunConfig.from_dict(results.config).train.epochs
-    return f"task {saved[0] + 1}: epoch {saved[1]}/{epochs} saved"
+    return f"task {saved[0] + 1}/{len(results.task_ids)}: epoch {saved[1]}/{epochs} saved"
 
 
 def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None = None, where: str = "") -> int:
