@@ -209,3 +209,23 @@ def test_status_piped_to_a_log_is_the_whole_table_uncut(capsys):
     text = capsys.readouterr().out
     assert all(s.cell.name in text for s in statuses)
     assert "│ running " in text and "│ failed " in text and reason in text
+
+
+def test_hours_left_costs_each_unfinished_cell_as_its_finished_kin_less_what_it_has_stored(capsys):
+    from t2s.cli.sweep import print_status
+    from t2s.lifelong.sweep import Cell, CellStatus, hours_left
+
+    def cell(algo: str, seed: int, suite: str = "libero_goal") -> Cell:
+        return Cell(suite, algo, seed)
+
+    statuses = [CellStatus(cell("t2s", 0), "done", hours=1.0), CellStatus(cell("t2s", 1), "done", hours=3.0),
+                CellStatus(cell("t2s", 2), "done", hours=2.5),  # median 2.5
+                CellStatus(cell("t2s", 3), "partial", hours=0.5),  # 2.0 left
+                CellStatus(cell("t2s", 4), "pending"),  # 2.5
+                CellStatus(cell("t2s", 5), "partial", hours=4.0),  # already past its kin: 0, not negative
+                CellStatus(cell("t2s", 6), "mismatched", hours=9.0),  # never run as the cell
+                CellStatus(cell("t2s", 0, "libero_object"), "pending"),  # another suite: no finished kin
+                CellStatus(cell("sequential", 0), "failed", hours=0.2)]  # no finished kin
+    assert hours_left(statuses) == (pytest.approx(4.5), 2)
+    print_status(statuses)
+    assert "about 4.5 cell-hours left for the 3 unfinished cells" in capsys.readouterr().out.replace("\n", " ")

@@ -115,6 +115,8 @@ def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
 
 
 def print_status(statuses) -> None:
+    from t2s.lifelong.sweep import hours_left
+
     table = Table(title="sweep cells")
     table.add_column("cell", no_wrap=True)
     for column in ("state", "tasks done", "unfinished task", "evaluations", "hours", "reason"):
@@ -128,3 +130,12 @@ def print_status(statuses) -> None:
     hours = sum(s.hours for s in statuses)
     console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n)
                   + f"; {hours:.1f} cell-hours stored so far (training and rolled-out evaluations)")
+    unfinished = sum(s.state not in ("done", "mismatched") for s in statuses)
+    left, uncosted = hours_left(statuses)
+    if unfinished > uncosted:
+        console.print(f"about {left:.1f} cell-hours left for the {unfinished - uncosted} unfinished cells whose suite "
+                      "and algorithm have a finished cell here (each costed as their median, less what it has stored)"
+                      + (f"; {uncosted} more with no finished cell to go by" if uncosted else ""))
+    elif unfinished:
+        console.print(f"{unfinished} unfinished cell(s), and no finished cell of the same suite and algorithm here "
+                      "to say how long they will take")

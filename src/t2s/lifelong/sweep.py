@@ -31,9 +31,11 @@ import itertools
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
@@ -233,6 +235,29 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
         status.state, status.reason = "failed", json.loads((run_dir / FAILED_FILE).read_text())["reason"]
     return status
+
+
+def hours_left(statuses: list[CellStatus]) -> tuple[float, int]:
+    """Cell-hours the unfinished cells still need, and how many of them could not be costed.
+
+    Each unfinished cell (pending, partial, running or failed: a rerun continues them all)
+    costs what the sweep's finished cells of its suite and algorithm cost (their median), less
+    what it has stored already; a cell with no finished kin in the sweep is not guessed at.
+    A mismatched cell is never run as the cell, so it costs nothing.
+    """
+    finished: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for s in statuses:
+        if s.state == "done":
+            finished[(s.cell.suite, s.cell.algo)].append(s.hours)
+    left, uncosted = 0.0, 0
+    for s in statuses:
+        if s.state in ("done", "mismatched"):
+            continue
+        if kin := finished.get((s.cell.suite, s.cell.algo)):
+            left += max(statistics.median(kin) - s.hours, 0.0)
+        else:
+            uncosted += 1
+    return left, uncosted
 
 
 def _unfinished_task(run_dir: Path, results: RunResults) -> str:
