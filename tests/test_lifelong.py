@@ -383,6 +383,13 @@ def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
     _assert_same_run(uninterrupted(algo), cut)
 
 
+def test_reproduce_refuses_an_option_its_algorithm_refuses_before_making_demos(cli, tmp_path: Path):
+    refused = cli("reproduce", "--suite", SMALL_SUITE, "--algo", "er", "--algo-option", "n_memories=0",
+                  "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"))
+    assert refused.returncode == 2 and "er's n_memories must be at least 1, not 0" in refused.stderr
+    assert not (tmp_path / "demos").exists() and not (tmp_path / "run").exists()
+
+
 @pytest.mark.slow
 def test_reproduce_runs_every_stage_and_points_to_the_report(cli, data: Path, tmp_path: Path):
     out = tmp_path / "run"

@@ -65,6 +65,18 @@ def test_a_grid_no_algorithm_takes_is_a_clear_error(cli, tmp_path: Path):
     assert not (tmp_path / "sweep").exists()
 
 
+@pytest.mark.parametrize(("args", "says"), [
+    (["--algos", "sequential,sequentail"], "unknown algorithm 'sequentail'"),
+    (["--algos", "sequential", "--tasks", "12"], "task id 12 is out of range"),
+    (["--algos", "packnet", "--grid", "prune=0.5,2"], "packnet's prune must be in [0, 1], not 2"),
+])
+def test_a_cell_that_could_not_run_is_refused_before_the_sweep_or_its_demos_are_made(cli, tmp_path: Path, args, says):
+    refused = cli("sweep", "--suites", SMALL_SUITE, *args, "--data-root", str(tmp_path / "demos"),
+                  "--out", str(tmp_path / "sweep"))
+    assert refused.returncode == 2 and says in refused.stderr and "Traceback" not in refused.stderr
+    assert not (tmp_path / "demos").exists() and not (tmp_path / "sweep").exists()
+
+
 def test_each_task_makes_one_one_task_run_per_task_and_a_grid_only_where_it_applies(tmp_path: Path):
     from t2s.lifelong.sweep import SweepSpec, cell_command
 
@@ -107,9 +119,13 @@ def test_one_at_a_time_varies_each_option_and_order_alone_around_the_defaults(tm
                      "t2s_mu-0.9", "t2s_naive_tokens-True", "t2s_order-shuffle0"]  # 1 + 4 + 1 for t2s, not 2·1·1·2
     full = SweepSpec(**{**vars(spec), "one_at_a_time": False})
     assert len([c for c in full.cells() if c.algo == "t2s"]) == 2 * 1 * 1 * 2
+    with pytest.raises(T2SError, match="naive_tokens replaces the token guidance"):  # a cell T2S refuses
+        open_sweep(tmp_path / "product", full)
+    assert not (tmp_path / "product").exists()
     open_sweep(tmp_path, spec)
-    with pytest.raises(T2SError, match="one_at_a_time: False → True"):  # the same out asked for the product
-        open_sweep(tmp_path, full)
+    runnable = SweepSpec(**{**vars(full), "grid": {"mu": [0.1, 0.9], "guidance": ["task_id"]}})
+    with pytest.raises(T2SError, match="one_at_a_time: False → True"):  # the same out asked for a product
+        open_sweep(tmp_path, runnable)
 
 
 def _stored_run(spec, cell, out: Path, epochs: int | None = None) -> None:

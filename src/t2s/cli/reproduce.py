@@ -56,13 +56,14 @@ def reproduce(
     data = data or recipe.default_dir(suite)
     out = out or Path("runs") / f"{suite}_{algo}_{profile}_s{seed}"
     config = run_config(profile, seed, overrides)
+    request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
+    request.algorithm()  # an unknown algorithm or a refused option fails before the demos are made
     stages = _Stages()
     with stages(f"1/4 demos: {len(order)} tasks × {demos_per_task} in {data}"):
         make_demos(suite, order, recipe, data)
     with stages("2/4 features"):
         print_features(make_features(data, config.train.feature_views), "")
     with stages(f"3/4 {algo} run in {out}"):
-        request = RunRequest(suite, algo, order, data, out, config, parse_algo_options(option), video=video)
         results = LifelongRun.start_or_continue(request, progress_events()).run()
         print_summary(results, out)
     with stages("4/4 report"):

@@ -63,9 +63,10 @@ def evaluate(
     from t2s.envs.render_profiles import check_same_render_profile
     from t2s.lifelong.single_task import evaluate_single, open_trained
 
+    trained = open_trained(run)  # not a run, or not trained: refused before any progress is drawn
     if render_profile is not None:
-        check_same_render_profile(open_trained(run).features[0].render_profile, render_profile)
-    bar = tqdm(total=episodes, desc="evaluation", unit="episode")
+        check_same_render_profile(trained.features[0].render_profile, render_profile)
+    bar = tqdm(total=episodes or trained.config.eval.episodes, desc="evaluation", unit="episode")
     wins = []
 
     def on_episode(result) -> None:

@@ -44,7 +44,7 @@ from t2s.data.dataset import WindowDataset
 from t2s.data.features import TaskFeatures, VisualForm, load_features
 from t2s.data.generate import dataset_spec
 from t2s.files import atomic_path, directory_lock
-from t2s.lifelong.algorithms import Stage, algorithm_class
+from t2s.lifelong.algorithms import Algorithm, Stage, algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.evaluation import EvalJob, Evaluator, RolloutEvaluator
 from t2s.lifelong.results import RESULTS_FILE, Evaluation, RunResults
@@ -71,6 +71,10 @@ class RunRequest:
     config: RunConfig
     algo_options: dict[str, Any] = field(default_factory=dict)
     video: bool = False  # one MP4 per evaluation episode under RUN/videos (t2s.envs.video)
+
+    def algorithm(self) -> Algorithm:
+        """The algorithm asked for, built: an unknown name or a refused option fails here."""
+        return algorithm_class(self.algo)(self.config, len(self.task_ids), **self.algo_options)
 
 
 @dataclass
@@ -161,7 +165,7 @@ class LifelongRun:
         if (Path(req.out) / RESULTS_FILE).exists():
             raise T2SError(f"{req.out} already holds a run; continue it with `t2s run --resume {req.out}` "
                            "or choose another --out")
-        algo = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)  # bad options fail now
+        algo = req.algorithm()  # bad options fail now
         features = _task_features(req.suite, req.task_ids, req.data, req.config)
         plan = algo.plan(len(req.task_ids))
         results = RunResults(
@@ -452,7 +456,7 @@ def _sampling_seed(seed: int, after_task: int, epoch: int | None, task: int) -> 
 def request_differences(req: RunRequest, results: RunResults) -> list[str]:
     """``what: requested → stored`` for every way the stored run differs from ``req``."""
     stored = RunConfig.from_dict(results.config)
-    algo = algorithm_class(req.algo)(req.config, len(req.task_ids), **req.algo_options)
+    algo = req.algorithm()
     changed = [f"{name}: {mine!r} → {theirs!r}" for name, mine, theirs in (
         ("suite", req.suite, results.suite), ("algo", req.algo, results.algo),
         ("tasks", list(req.task_ids), results.task_ids), ("algo options", dict(req.algo_options), results.algo_options),

@@ -129,8 +129,14 @@ class SweepSpec:
 
 
 def open_sweep(out: Path, spec: SweepSpec) -> SweepSpec:
-    """``spec`` written to ``out/sweep.json``; an existing sweep continues only with the same spec."""
+    """``spec`` written to ``out/sweep.json``; an existing sweep continues only with the same spec.
+
+    Every cell's algorithm is built first, so an unknown algorithm or task, or an option value
+    one of them refuses, fails before the sweep or its demos are made.
+    """
     spec.check()
+    for cell in spec.cells():
+        cell_request(spec, cell, out).algorithm()
     path = Path(out) / SPEC_FILE
     if path.exists():
         stored = load_spec(out)
