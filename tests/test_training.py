@@ -129,6 +129,13 @@ def test_two_settings_after_one_set_get_a_hint(cli):
     assert "Traceback" not in slip.stderr
 
 
+def test_train_refuses_a_task_out_of_range_by_name_before_reading_any_data(cli, tmp_path: Path):
+    refused = cli("train", "--suite", SMALL_SUITE, "--task", "99", "--data", str(tmp_path / "nothing"),
+                  "--out", str(tmp_path / "run"))
+    assert refused.returncode == 2 and "task id 99 is out of range" in refused.stderr
+    assert "epoch" not in refused.stderr and not (tmp_path / "run").exists()
+
+
 @pytest.mark.slow
 def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos: Path, tmp_path: Path):
     run, data = tmp_path / "run", tmp_path / "demos"
@@ -138,11 +145,12 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     small_demos = data
     missing = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                   "--out", str(run), "--profile", "smoke")
-    assert missing.returncode == 2 and "t2s features build" in missing.stderr
+    assert missing.returncode == 2 and "t2s features build" in missing.stderr and "epoch" not in missing.stderr
     assert cli("features", "build", "--data", str(small_demos)).returncode == 0
     trained = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                   "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
     assert trained.returncode == 0, trained.stderr
+    assert f"{SMALL_SUITE} task {SMALL_TASK}: 100%" in trained.stderr  # its epochs' bar, drawn once the data were read
     stored = json.loads((run / "results.json").read_text())  # a one-task lifelong run, trained, not evaluated
     assert stored["config"]["train"]["epochs"] == 1 and stored["config"]["profile"] == "smoke"
     assert stored["provenance"]["versions"]["torch"] == torch.__version__ and "git_commit" in stored["provenance"]

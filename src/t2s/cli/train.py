@@ -24,19 +24,24 @@ def train(
     from tqdm import tqdm
 
     from t2s.cli.settings import run_config
-    from t2s.envs.suites import check_suite
+    from t2s.envs.suites import get_task
+    from t2s.lifelong.runner import Events
     from t2s.lifelong.single_task import train_single
 
-    check_suite(suite)
+    get_task(suite, task)  # an unknown suite or a task id out of range: refused by name first
     config = run_config(profile, seed, overrides)
-    bar = tqdm(total=config.train.epochs, desc=f"{suite} task {task}", unit="epoch")
+    bar: list[tqdm] = []  # drawn once the data are read: bad data or a taken --out fail before it
 
-    def progress(stats) -> None:
-        bar.set_postfix(loss=f"{stats.loss:.3f}")
-        bar.update(1)
+    def started(k: int, m: int, instruction: str) -> None:
+        bar.append(tqdm(total=config.train.epochs, desc=f"{suite} task {task}", unit="epoch"))
 
-    trained = train_single(suite, task, data, out, config, overwrite, progress, architecture)
-    bar.close()
+    def epoch_done(k: int, stats) -> None:
+        bar[0].set_postfix(loss=f"{stats.loss:.3f}")
+        bar[0].update(1)
+
+    trained = train_single(suite, task, data, out, config, overwrite, Events(started, epoch_done), architecture)
+    for b in bar:
+        b.close()
     (epochs,) = trained.results.train
     console.print(
         f"trained {len(trained.features[0].lengths)} demos ({sum(e['samples'] for e in epochs) // len(epochs)} "

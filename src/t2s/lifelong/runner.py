@@ -241,6 +241,7 @@ class LifelongRun:
         with directory_lock(self.out, "t2s train"), torch_threads(self.config.train.threads):
             self._prepare()
             if not self.results.trained_tasks:
+                self.events.task_started(0, len(self.plan), self._describe(self.plan[0]))
                 self._train(0, self.plan[0], evaluate=False)
         return self.results
 

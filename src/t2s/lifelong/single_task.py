@@ -33,7 +33,6 @@ from t2s.lifelong.config import RunConfig
 from t2s.lifelong.evaluation import RolloutEvaluator
 from t2s.lifelong.results import RESULTS_FILE
 from t2s.lifelong.runner import CHECKPOINTS, Events, LifelongRun, RunRequest
-from t2s.lifelong.trainer import EpochStats
 from t2s.provenance import provenance
 
 EVAL_FILE = "eval.json"
@@ -43,10 +42,12 @@ ARCHITECTURES = {"t2s": "t2s", "linear": "sequential"}
 
 def train_single(
     suite: str, task_id: int, data: Path, out: Path, config: RunConfig,
-    overwrite: bool = False, progress: Callable[[EpochStats], None] | None = None,
-    architecture: str = "t2s",
+    overwrite: bool = False, events: Events | None = None, architecture: str = "t2s",
 ) -> LifelongRun:
-    """Train a one-task run of (suite, task) on ``data``'s features; returns the trained run."""
+    """Train a one-task run of (suite, task) on ``data``'s features; returns the trained run.
+
+    ``events``: the run's (``task_started`` once its data are read, ``epoch_done`` per epoch).
+    """
     if architecture not in ARCHITECTURES:
         raise T2SError(f"unknown policy architecture {architecture!r}; choose one of: {', '.join(ARCHITECTURES)}")
     out = Path(out)
@@ -55,7 +56,6 @@ def train_single(
             raise T2SError(f"{out} already holds a run; pick another --out, or pass --overwrite to train it "
                            "again from scratch")
         _clear(out)
-    events = Events(epoch_done=lambda s, stats: progress(stats)) if progress else None
     run = LifelongRun.start(RunRequest(suite, ARCHITECTURES[architecture], [task_id], data, out, config), events)
     run.train_first_stage()
     return run
