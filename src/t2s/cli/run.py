@@ -70,6 +70,8 @@ def progress_events():
         how = (f"in {e.seconds:.0f} s" if e.reused_from is None
                else f"copied from {_source(e.reused_from)} (identical policy)")
         tqdm.write(f"  eval task {e.task + 1} ({when}): {e.successes}/{e.episodes} {how}")
+        if "epochs" in bar:  # the bar's time and s/epoch are training's: an evaluation inside it is not an epoch
+            bar["epochs"].unpause()
 
     def warned(message: str) -> None:
         console.print(f"[yellow]warning:[/yellow] {message}")
