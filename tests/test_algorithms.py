@@ -31,7 +31,7 @@ from t2s.lifelong.runner import (
     checkpoint_path,
     partial_path,
     request_differences,
-    saved_epoch,
+    saved_progress,
 )
 from t2s.lifelong.trainer import train_task
 from t2s.models.heads import GMMHead
@@ -129,7 +129,8 @@ def test_a_task_cut_short_inside_its_epochs_goes_on_from_its_last_saved_epoch_as
     whole, out = whole_runs[algo], tmp_path / "cut"
     run = _cut_inside_the_last_stage(data, out, algo)
     last = len(run.plan) - 1
-    assert saved_epoch(out, len(TASKS)) == (run.plan[last].row, 1)  # what `t2s sweep status` shows of it
+    k, progress = saved_progress(out, len(TASKS))  # what `t2s sweep status` shows of it
+    assert (k, progress.last_epoch, len(progress.epochs)) == (run.plan[last].row, 1, 1)
     trained: list[tuple[int, int]] = []
     run.events = Events(epoch_done=lambda stage, stats: trained.append((stage, stats.epoch)))
     resumed = run.run()

@@ -188,7 +188,9 @@ def test_status_says_how_far_the_unfinished_task_of_a_partial_cell_is(tmp_path: 
     partial_path(tmp_path / cell.name, 0).parent.mkdir(exist_ok=True)
     torch.save({"progress": progress.to_dict()}, partial_path(tmp_path / cell.name, 0))
     epochs = RunConfig.from_dict(run.config).train.epochs
-    assert cell_status(spec, tmp_path, cell).now == f"task 1/1: epoch 3/{epochs} saved"
+    cut = cell_status(spec, tmp_path, cell)
+    assert cut.now == f"task 1/1: epoch 3/{epochs} saved"
+    assert cut.hours == pytest.approx(status.hours + 3 / 3600)  # its saved epochs' training counts as stored
 
 
 def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():

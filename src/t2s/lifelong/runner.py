@@ -104,9 +104,10 @@ def partial_path(out: Path, k: int) -> Path:
     return Path(out) / CHECKPOINTS / f"task_{k}.partial.pt"
 
 
-def saved_epoch(out: Path, tasks: int) -> tuple[int, int] | None:
-    """(task index, its last saved epoch) of the task training or cut short in run ``out`` of
-    ``tasks`` tasks; None while none is saved (or the one there cannot be read)."""
+def saved_progress(out: Path, tasks: int) -> tuple[int, TrainProgress] | None:
+    """(task index, its training so far: epochs saved, their seconds) of the task training or
+    cut short in run ``out`` of ``tasks`` tasks; None while none is saved (or the one there
+    cannot be read)."""
     for k in range(tasks):
         path = partial_path(out, k)
         if not path.is_file():
@@ -115,7 +116,7 @@ def saved_epoch(out: Path, tasks: int) -> tuple[int, int] | None:
             progress = TrainProgress.from_dict(torch.load(path, map_location="cpu", weights_only=False)["progress"])
         except Exception:  # being written, or truncated: the run itself warns when it reads it
             continue
-        return k, progress.last_epoch
+        return k, progress
     return None
 
 

@@ -47,7 +47,8 @@ from t2s.files import LOCK_FILE, write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.results import RESULTS_FILE, RunResults
-from t2s.lifelong.runner import RunRequest, request_differences, saved_epoch
+from t2s.lifelong.runner import RunRequest, request_differences, saved_progress
+from t2s.lifelong.trainer import TrainProgress
 
 SPEC_FILE, LOG_FILE, FAILED_FILE = "sweep.json", "log.txt", "failed.json"
 LOCK_WAIT_S = 120  # how long a retried cell waits for its lost attempt's process to let go
@@ -211,7 +212,7 @@ class CellStatus:
     finished_tasks: int = 0
     tasks: int = 0
     evaluations: int = 0
-    hours: float = 0.0  # training and rolled-out evaluation stored so far (``RunResults.time_ledger``)
+    hours: float = 0.0  # training (its saved epochs too) and rolled-out evaluation stored so far
     reason: str = ""
     now: str = ""  # the unfinished task's stage: trained with its row left to evaluate, or its saved epoch
 
@@ -235,7 +236,10 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
             status.reason = (f"holds a run started with other settings ({'; '.join(changed)}, cell → stored): "
                              "move it away to run the cell")
             return status
-        status.now = _unfinished_task(run_dir, results) if status.state == "partial" else ""
+        if status.state == "partial":
+            saved = saved_progress(run_dir, len(results.task_ids))
+            status.now = _unfinished_task(results, saved)
+            status.hours += sum(e.seconds for e in saved[1].epochs) / 3600 if saved else 0.0
     if status.state != "done" and is_running(run_dir):
         status.state = "running"
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
@@ -266,18 +270,17 @@ def hours_left(statuses: list[CellStatus]) -> tuple[float, int]:
     return left, uncosted
 
 
-def _unfinished_task(run_dir: Path, results: RunResults) -> str:
+def _unfinished_task(results: RunResults, saved: tuple[int, TrainProgress] | None) -> str:
     """Where a partial cell's unfinished task stands, as ``t2s run`` counts it: "task k/m" is
     the k-th of the run's m tasks (a one-task cell of suite task 3 is at task 1/1)."""
     k = results.trained_tasks
     if k > results.finished_tasks:
         evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
         return f"task {k}/{len(results.task_ids)}: trained, {len(evaluated)}/{k} of its row evaluated"
-    saved = saved_epoch(run_dir, len(results.task_ids))
     if saved is None:
         return ""
     epochs = RunConfig.from_dict(results.config).train.epochs
-    return f"task {saved[0] + 1}/{len(results.task_ids)}: epoch {saved[1]}/{epochs} saved"
+    return f"task {saved[0] + 1}/{len(results.task_ids)}: epoch {saved[1].last_epoch}/{epochs} saved"
 
 
 def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None = None, where: str = "") -> int:
