@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -25,26 +26,43 @@ def data_root(small_demos: Path, tmp_path: Path) -> Path:
     return root
 
 
+#: A method of a user's own that fails once its run has started (what a sweep can only find out
+#: by running it, unlike an unknown algorithm or an option value its class refuses).
+FAILS_AT_ITS_FIRST_TASK = """
+from t2s import T2SError
+from t2s.lifelong.algorithms import Sequential
+
+
+class FailsAtItsFirstTask(Sequential):
+    def start_task(self, k, features):
+        raise T2SError("this method fails at its first task")
+"""
+
+
 @pytest.mark.slow
-def test_a_sweep_runs_every_cell_once_skips_finished_ones_and_reports_them(cli, data_root: Path, tmp_path: Path):
+def test_a_sweep_runs_every_cell_once_skips_finished_ones_and_reports_them(cli, data_root: Path, tmp_path: Path,
+                                                                           monkeypatch):
+    (tmp_path / "fails.py").write_text(FAILS_AT_ITS_FIRST_TASK)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])))
     out = tmp_path / "sweep"
-    args = ["sweep", "--suites", SMALL_SUITE, "--algos", "sequential,t2s,packnet", "--grid", "mu=0.5,0.9",
-            "--grid", "prune=2", "--data-root", str(data_root), "--out", str(out), "--max-parallel", "2", *SMOKE]
+    args = ["sweep", "--suites", SMALL_SUITE, "--algos", "sequential,t2s,fails:FailsAtItsFirstTask",
+            "--grid", "mu=0.5,0.9", "--data-root", str(data_root), "--out", str(out), "--max-parallel", "2", *SMOKE]
     first = cli(*args)
-    # packnet's prune=2 is refused by PackNet: that cell fails with the reason, the others run.
+    # The user's method fails inside its run: that cell fails with the reason, the others run.
     assert first.returncode == 2 and "1 of 4 cells failed" in first.stderr
-    cells = {"sequential/seed0", "t2s_mu-0.5/seed0", "t2s_mu-0.9/seed0", "packnet_prune-2/seed0"}
+    cells = {"sequential/seed0", "t2s_mu-0.5/seed0", "t2s_mu-0.9/seed0", "fails:FailsAtItsFirstTask/seed0"}
     assert {p.relative_to(out / SMALL_SUITE).as_posix() for p in (out / SMALL_SUITE).glob("*/seed*")} == cells
     mu = RunResults.load(out / SMALL_SUITE / "t2s_mu-0.5" / "seed0")
     assert mu.finished_tasks == 1 and mu.algo_options == {"mu": 0.5} and mu.config["policy"]["mu"] == 0.5
-    failed = json.loads((out / SMALL_SUITE / "packnet_prune-2" / "seed0" / "failed.json").read_text())
-    assert "prune must be in [0, 1]" in failed["reason"]
+    failed = json.loads((out / SMALL_SUITE / "fails:FailsAtItsFirstTask" / "seed0" / "failed.json").read_text())
+    assert "fails at its first task" in failed["reason"]
 
     status = cli("sweep", "status", str(out))
-    assert status.returncode == 0 and "3 done, 1 failed;" in status.stdout and "prune must be in" in status.stdout
+    assert status.returncode == 0 and "3 done, 1 failed;" in status.stdout and "fails at its first" in status.stdout
     assert "cell-hours stored so far" in status.stdout
 
-    before = {c: (out / SMALL_SUITE / c / "results.json").read_text() for c in cells - {"packnet_prune-2/seed0"}}
+    finished = cells - {"fails:FailsAtItsFirstTask/seed0"}
+    before = {c: (out / SMALL_SUITE / c / "results.json").read_text() for c in finished}
     again = cli(*args)  # finished cells are skipped: their results are as they were
     assert again.returncode == 2
     assert {c: (out / SMALL_SUITE / c / "results.json").read_text() for c in before} == before

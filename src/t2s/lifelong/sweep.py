@@ -384,9 +384,14 @@ def _record_outcome(run_dir: Path, returncode: int) -> None:
         failed.unlink(missing_ok=True)
         return
     lines = [line.strip() for line in (run_dir / LOG_FILE).read_text(errors="replace").splitlines() if line.strip()]
-    starts = [i for i, line in enumerate(lines) if line.startswith("error:")]  # t2s's message, maybe wrapped
-    # t2s's message (maybe wrapped over lines), else a crash's last traceback line
-    reason = " ".join(lines[starts[-1]:]) if starts else (lines[-1] if lines else f"exit status {returncode}")
+    # t2s's message (maybe wrapped over lines, maybe after a progress bar's last frame on its
+    # line), else a crash's last traceback line
+    starts = [i for i, line in enumerate(lines) if "error:" in line]
+    if starts:
+        first = lines[starts[-1]]
+        reason = " ".join([first[first.rindex("error:"):], *lines[starts[-1] + 1:]])
+    else:
+        reason = lines[-1] if lines else f"exit status {returncode}"
     write_text(failed, json.dumps({"returncode": returncode, "reason": reason}) + "\n")
 
 
