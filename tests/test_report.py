@@ -289,13 +289,15 @@ def test_demos_made_again_are_the_same_demos_by_content(tmp_path: Path):
     assert "- ✗ the runs did not all learn from the same demo files (compared as files" in section
 
 
-def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: list[bool]) -> Path:
+def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: list[bool],
+            success_steps: int = 10) -> Path:
     """A finished one-task run (a cell of ``t2s sweep --each-task``) whose episode i, from init
-    state i, succeeded as ``successes[i]``."""
+    state i, succeeded as ``successes[i]`` (in ``success_steps`` steps; a failure at the cap, 30)."""
     config = {"profile": "smoke", "train": {"epochs": 2}, "eval": {"episodes": len(successes), "max_steps": 30}}
     run = RunResults("libero_goal", algo, [task], ["a"], config, seed, {"git_commit": "abc"}, finished_tasks=1)
     run.train.append([{"epoch": 2, "loss": 0.1, "seconds": 60.0, "samples": 100}])
-    episodes = [{"episode": i, "seed": i, "success": ok, "steps": 10 if ok else 30, "failure": "" if ok else "timeout"}
+    episodes = [{"episode": i, "seed": i, "success": ok, "steps": success_steps if ok else 30,
+                 "failure": "" if ok else "timeout"}
                 for i, ok in enumerate(successes)]
     rolled = Evaluation(0, 2, 0, len(successes), sum(successes), episode_results=episodes, seconds=30.0)
     run.evaluations += [rolled, Evaluation(0, None, 0, len(successes), sum(successes), episode_results=episodes,
@@ -307,8 +309,8 @@ def _single(tmp: Path, name: str, algo: str, seed: int, task: int, successes: li
 def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_table_one(tmp_path: Path):
     """20 episodes alone, 10 (states 0–9) lifelong: the gap counts the one-task episodes of states 0–9 only."""
     ok, ko = [True], [False]
-    singles = [_single(tmp_path, "t3s0", "t2s", 0, 3, ok * 10 + ok * 6 + ko * 4),  # 80 %, 100 % on states 0–9
-               _single(tmp_path, "t3s1", "t2s", 1, 3, ok * 6 + ko * 4 + ok * 6 + ko * 4),  # 60 %, 60 %
+    singles = [_single(tmp_path, "t3s0", "t2s", 0, 3, ok * 10 + ok * 6 + ko * 4, 25),  # 80 %, 100 % on states 0–9
+               _single(tmp_path, "t3s1", "t2s", 1, 3, ok * 6 + ko * 4 + ok * 6 + ko * 4, 20),  # 60 %, 60 %
                _single(tmp_path, "t8s0", "t2s", 0, 8, ok * 9 + ko + ok * 9 + ko),  # 90 %, 90 %
                _single(tmp_path, "q3s0", "sequential", 0, 3, ok * 14 + ko * 6)]  # 70 %
     lifelong = _run(tmp_path, "t2s", "t2s", 0, [[0.8], [0.8, 0.9]])  # task 8 first (80 %), then task 3 (90 %)
@@ -321,6 +323,8 @@ def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_
     assert "| 3 | 70 | 70 ± 10 (n=2) | 90 | 80 ± 20 (n=2) | +10 |" in text
     assert "| 8 |  | 90 | 80 | 90 | -10 |" in text
     assert "| mean over tasks | 70.0 | 80.0 | 85.0 | 85.0 | 0.0 |" in text
+    # Steps to success over both seeds' successes: 12 in 20 steps, 16 in 25: the median is 25 (the mean 23).
+    assert "| 3 | 10 (max 10) of 30 | 25 (max 25) of 30 |" in text and "| 8 |  | 10 (max 10) of 30 |" in text
     assert len(_run_sections(text)) == 1  # the lifelong run's; each one-task run is one line
     assert f"- `{singles[1]}`: t2s on libero_goal task 3, seed 1, 60 % of 20 episodes" in text
 

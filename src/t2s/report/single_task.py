@@ -8,6 +8,10 @@ own table: per suite and task, each method's mean ± standard error over its one
 diagonal (``final`` reading) and its gap to the single-task number — how much of what the
 method learns alone it keeps learning in the middle of a task sequence.
 
+A second table gives the steps the successes took against the episode cap: a task whose
+successes need most of the cap (a long, multi-stage one) loses an episode to each hesitation,
+which success alone does not show.
+
 The gap compares like with like: a lifelong run usually rolls out fewer episodes (init
 states 0–9 against 0–19), so the single-task side of it counts only the one-task runs'
 episodes from the lifelong runs' init states.
@@ -15,6 +19,7 @@ episodes from the lifelong runs' init states.
 
 from __future__ import annotations
 
+import statistics
 from collections import defaultdict
 
 from t2s.lifelong.results import RunResults
@@ -24,6 +29,12 @@ INTRO = ("Success in % of one-task runs with the trained policy (mean ± standar
          "*lifelong*: the same method's diagonal r[m][m] for that task in the report's lifelong runs (`final` "
          "reading, mean over them); *single on those states*: the one-task runs' episodes from the lifelong "
          "runs' init states only; Δ = lifelong − single on those states.")
+
+
+STEPS_INTRO = ("Steps to success: the median (and the most) steps of the successful episodes of each method's "
+               "one-task runs, all seeds together, of the episode cap `eval.max_steps`. A task whose successes use "
+               "most of the cap is one where a hesitation costs the episode; its demos' length sets the pace the "
+               "policy imitates.")
 
 
 def is_single_task(run: RunResults) -> bool:
@@ -40,12 +51,25 @@ def _states(run: RunResults) -> range:
     return eval_states(run.config["eval"])
 
 
+def _final_episodes(run: RunResults) -> list[dict]:
+    """The episodes of a one-task run's evaluation with its trained policy."""
+    return next(e for e in run.evaluations if e.epoch is None).episode_results
+
+
 def _rate_on(run: RunResults, states: range) -> float | None:
     """A one-task run's final success (%) over its episodes from ``states`` (None: none)."""
-    final = next(e for e in run.evaluations if e.epoch is None)
     first = _states(run).start
-    hits = [ep["success"] for ep in final.episode_results if first + ep["episode"] in states]
+    hits = [ep["success"] for ep in _final_episodes(run) if first + ep["episode"] in states]
     return 100 * sum(hits) / len(hits) if hits else None
+
+
+def _steps_to_success(runs: list[RunResults]) -> str:
+    """'median (max N) of cap' over the successful final episodes of ``runs`` ('' without runs)."""
+    if not runs:
+        return ""
+    cap = "/".join(str(c) for c in sorted({r.config["eval"]["max_steps"] for r in runs}))
+    steps = [ep["steps"] for r in runs for ep in _final_episodes(r) if ep["success"]]
+    return f"{statistics.median(steps):.0f} (max {max(steps)}) of {cap}" if steps else f"no success, of {cap}"
 
 
 def _cell(values: list[float]) -> str:
@@ -118,5 +142,9 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
         mean_row = [f"{sum(task_means) / len(task_means):.1f}" if (task_means := means.get(c)) else "" for c in header]
         lines.append("| mean over tasks | " + " | ".join(mean_row) + " |")
         ranges = ", ".join(f"{r.start}–{r.stop - 1}" for r in sorted(alone_states, key=lambda r: r.start))
-        parts += [f"One-task runs of {suite} roll out init states {ranges}.", "", *lines, ""]
+        steps = [f"| {suite} task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        steps += [f"| {task} | " + " | ".join(_steps_to_success(single.get((suite, task, m), [])) for m in methods)
+                  + " |" for task in tasks]
+        parts += [f"One-task runs of {suite} roll out init states {ranges}.", "", *lines, "", STEPS_INTRO, "",
+                  *steps, ""]
     return parts
