@@ -146,9 +146,9 @@ def test_one_at_a_time_varies_each_option_and_order_alone_around_the_defaults(tm
         open_sweep(tmp_path, runnable)
 
 
-def _stored_run(spec, cell, out: Path, epochs: int | None = None) -> None:
+def _stored_run(spec, cell, out: Path, epochs: int | None = None, successes: int = 5) -> None:
     """A finished run in the cell's directory, as its ``t2s run`` would have started it
-    (with ``epochs``: another number of epochs, i.e. another run)."""
+    (with ``epochs``: another number of epochs, i.e. another run), ``successes`` of 10 episodes."""
     from t2s.lifelong.algorithms import algorithm_class
     from t2s.lifelong.sweep import cell_request
 
@@ -159,7 +159,7 @@ def _stored_run(spec, cell, out: Path, epochs: int | None = None) -> None:
     run = RunResults(req.suite, req.algo, list(req.task_ids), ["a"], config.to_dict(), req.config.seed, {},
                      finished_tasks=1, algo_options=dict(req.algo_options))
     run.train.append([{"epoch": 1, "loss": 0.1, "seconds": 1800.0, "samples": 10}])  # half an hour each
-    run.evaluations.append(Evaluation(0, None, 0, 10, 5, seconds=1800.0))
+    run.evaluations.append(Evaluation(0, None, 0, 10, successes, seconds=1800.0))
     run.save(out / cell.name)
 
 
@@ -265,3 +265,34 @@ def test_hours_left_costs_each_unfinished_cell_as_its_finished_kin_less_what_it_
     assert hours_left(statuses) == (pytest.approx(4.5), 2)
     print_status(statuses)
     assert "about 4.5 cell-hours left for the 3 unfinished cells" in capsys.readouterr().out.replace("\n", " ")
+
+
+def test_choose_takes_the_highest_auc_off_the_reported_states_a_tie_going_to_the_nearest_value(cli, tmp_path: Path):
+    from t2s.lifelong.selection import choose_option
+    from t2s.lifelong.sweep import SweepSpec, open_sweep
+
+    def sweep(out: Path, successes: dict[float, int | None], overrides: list[str]) -> Path:
+        """A sweep over M2Distill's policy weight whose cell of weight w succeeded successes[w] of 10 times
+        (None: not run yet)."""
+        spec = open_sweep(out, SweepSpec(suites=[SMALL_SUITE], algos=["m2distill"], seeds=[0], profile="smoke",
+                                         tasks=str(SMALL_TASK), grid={"policy": list(successes)},
+                                         overrides=overrides, data={SMALL_SUITE: "data"}))
+        for cell in spec.cells():
+            if (n := successes[cell.options["policy"]]) is not None:
+                _stored_run(spec, cell, out, successes=n)
+        return out
+
+    held_out = ["eval.first_state=20"]
+    tie = sweep(tmp_path / "tie", {0.1: 5, 1: 7, 10: 7}, held_out)
+    choice = choose_option(tie, "policy", near=1)
+    assert choice.chosen == 1 and choice.mean(10) == pytest.approx(0.7) and choice.states.start == 20
+    with pytest.raises(T2SError, match="tie at AUC 70.0"):
+        choose_option(tie, "policy")  # no rule to break it: refused, not guessed
+    assert choose_option(sweep(tmp_path / "clear", {0.1: 8, 1: 7, 10: 2}, held_out), "policy", near=1).chosen == 0.1
+    with pytest.raises(T2SError, match="which include the reported runs'"):
+        choose_option(sweep(tmp_path / "reported", {0.1: 8, 1: 7}, []), "policy", near=1)
+    with pytest.raises(T2SError, match="1 cell.* not finished"):
+        choose_option(sweep(tmp_path / "part", {0.1: 8, 1: None}, held_out), "policy", near=1)
+    printed = cli("sweep", "choose", str(tie), "--option", "policy", "--near", "1")
+    assert printed.returncode == 0, printed.stderr
+    assert "chosen: policy=1 " in printed.stdout.replace("\n", " ")

@@ -114,6 +114,28 @@ def status(out: Path = typer.Argument(..., help="A sweep directory.")) -> None:
     print_status([cell_status(spec, out, cell) for cell in spec.cells()])
 
 
+@app.command()
+def choose(
+    out: Path = typer.Argument(..., help="A finished sweep over the option (e.g. --grid policy=0.1,1,10)."),
+    option: str = typer.Option(..., "--option", help="The algorithm option to choose, e.g. policy."),
+    near: float = typer.Option(None, "--near", help="A tie goes to the value nearest this (e.g. the default)."),
+) -> None:
+    """The option value with the highest AUC on the sweep's held-out init states (never the reported ones)."""
+    from t2s.lifelong.selection import choose_option
+
+    choice = choose_option(out, option, near)
+    table = Table(title=f"{option}: AUC (final reading) on init states {choice.states.start}–{choice.states.stop - 1}")
+    for column in (option, "cells", "AUC %", ""):
+        table.add_column(column)
+    for value in sorted(choice.values, key=lambda v: (str(type(v)), v)):
+        table.add_row(str(value), str(len(choice.values[value])), f"{100 * choice.mean(value):.1f}",
+                      "chosen" if value == choice.chosen else "")
+    print_table(table)
+    console.print(f"chosen: {option}={choice.chosen} (the reported runs roll out init states "
+                  f"{choice.reported.start}–{choice.reported.stop - 1}, which this sweep did not); run it with "
+                  f"--algo-option {option}={choice.chosen}, or in a sweep --grid {option}={choice.chosen}")
+
+
 def print_status(statuses) -> None:
     from t2s.lifelong.sweep import hours_left
 
