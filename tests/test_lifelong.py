@@ -383,6 +383,20 @@ def test_a_run_killed_inside_a_row_resumes_there_without_training_again(
     _assert_same_run(uninterrupted(algo), cut)
 
 
+def test_off_a_terminal_a_run_logs_its_epochs_as_lines_not_progress_bar_frames(capsys):
+    from t2s.cli.run import LOG_EVERY_EPOCHS, progress_events
+    from t2s.lifelong.trainer import EpochStats
+
+    events = progress_events()  # pytest captures the output: not a terminal, as a sweep cell's log.txt
+    events.task_started(0, 2, "put the bowl on the plate")
+    for epoch in range(1, 2 * LOG_EVERY_EPOCHS + 2):
+        events.epoch_done(0, EpochStats(epoch, 1 / epoch, 2.0, 10))
+    out = capsys.readouterr()
+    assert "\r" not in out.out + out.err
+    assert out.out.splitlines() == ["task 1/2: put the bowl on the plate", "  epoch 1: loss 1.0000 in 2.0 s",
+                                    "  epoch 10: loss 0.1000 in 2.0 s", "  epoch 20: loss 0.0500 in 2.0 s"]
+
+
 def test_reproduce_refuses_an_option_its_algorithm_refuses_before_making_demos(cli, tmp_path: Path):
     refused = cli("reproduce", "--suite", SMALL_SUITE, "--algo", "er", "--algo-option", "n_memories=0",
                   "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"))

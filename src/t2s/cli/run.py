@@ -48,22 +48,33 @@ def run(
     print_summary(run.run(), out)
 
 
+#: Off a terminal (a sweep cell's log.txt, a batch job's output) a task's epochs are lines, one
+#: every this many epochs and the first, instead of a progress bar's frames.
+LOG_EVERY_EPOCHS = 10
+
+
 def progress_events():
+    """The run's progress: a bar of epochs per task on a terminal, plain lines in a log."""
     from tqdm import tqdm
 
     from t2s.lifelong.runner import Events
 
     bar: dict[str, tqdm] = {}
+    on_terminal = console.is_terminal
 
     def task_started(k: int, m: int, instruction: str) -> None:
         if "epochs" in bar:
-            bar["epochs"].close()
+            bar.pop("epochs").close()
         tqdm.write(f"task {k + 1}/{m}: {instruction}")
-        bar["epochs"] = tqdm(desc=f"task {k + 1}/{m}", unit="epoch")
+        if on_terminal:
+            bar["epochs"] = tqdm(desc=f"task {k + 1}/{m}", unit="epoch")
 
     def epoch_done(k: int, stats) -> None:
-        bar["epochs"].set_postfix(loss=f"{stats.loss:.3f}")
-        bar["epochs"].update(stats.epoch - bar["epochs"].n)  # a resumed task's bar starts where it was cut short
+        if "epochs" in bar:
+            bar["epochs"].set_postfix(loss=f"{stats.loss:.3f}")
+            bar["epochs"].update(stats.epoch - bar["epochs"].n)  # a resumed task's bar starts where it was cut short
+        elif stats.epoch == 1 or stats.epoch % LOG_EVERY_EPOCHS == 0:
+            tqdm.write(f"  epoch {stats.epoch}: loss {stats.loss:.4f} in {stats.seconds:.1f} s")
 
     def evaluated(e) -> None:
         when = f"epoch {e.epoch}" if e.epoch is not None else "after the task"
