@@ -150,7 +150,7 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     trained = cli("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
                   "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
     assert trained.returncode == 0, trained.stderr
-    assert f"{SMALL_SUITE} task {SMALL_TASK}: 100%" in trained.stderr  # its epochs' bar, drawn once the data were read
+    assert "task 1/1: put the bowl on the plate\n  epoch 1: loss" in trained.stdout  # t2s run's progress, logged
     stored = json.loads((run / "results.json").read_text())  # a one-task lifelong run, trained, not evaluated
     assert stored["config"]["train"]["epochs"] == 1 and stored["config"]["profile"] == "smoke"
     assert stored["provenance"]["versions"]["torch"] == torch.__version__ and "git_commit" in stored["provenance"]

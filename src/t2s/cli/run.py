@@ -53,8 +53,9 @@ def run(
 LOG_EVERY_EPOCHS = 10
 
 
-def progress_events():
-    """The run's progress: a bar of epochs per task on a terminal, plain lines in a log."""
+def progress_events(epochs: int | None = None):
+    """The run's progress: a bar of epochs per task on a terminal (out of ``epochs`` where
+    known), plain lines in a log."""
     from tqdm import tqdm
 
     from t2s.lifelong.runner import Events
@@ -67,13 +68,15 @@ def progress_events():
             bar.pop("epochs").close()
         tqdm.write(f"task {k + 1}/{m}: {instruction}")
         if on_terminal:
-            bar["epochs"] = tqdm(desc=f"task {k + 1}/{m}", unit="epoch")
+            bar["epochs"] = tqdm(total=epochs, desc=f"task {k + 1}/{m}", unit="epoch")
 
     def epoch_done(k: int, stats) -> None:
         if "epochs" in bar:
             bar["epochs"].set_postfix(loss=f"{stats.loss:.3f}")
             bar["epochs"].update(stats.epoch - bar["epochs"].n)  # a resumed task's bar starts where it was cut short
-        elif stats.epoch == 1 or stats.epoch % LOG_EVERY_EPOCHS == 0:
+            if epochs is not None and stats.epoch >= epochs:
+                bar.pop("epochs").close()
+        elif not on_terminal and (stats.epoch == 1 or stats.epoch % LOG_EVERY_EPOCHS == 0):
             tqdm.write(f"  epoch {stats.epoch}: loss {stats.loss:.4f} in {stats.seconds:.1f} s")
 
     def evaluated(e) -> None:

@@ -21,27 +21,16 @@ def train(
     architecture: str = typer.Option("t2s", "--policy", help="t2s, or linear: the baselines' nn.Linear twin."),
 ) -> None:
     """Train one task's policy by behaviour cloning on cached features."""
-    from tqdm import tqdm
-
+    from t2s.cli.run import progress_events
     from t2s.cli.settings import run_config
     from t2s.envs.suites import get_task
-    from t2s.lifelong.runner import Events
     from t2s.lifelong.single_task import train_single
 
     get_task(suite, task)  # an unknown suite or a task id out of range: refused by name first
     config = run_config(profile, seed, overrides)
-    bar: list[tqdm] = []  # drawn once the data are read: bad data or a taken --out fail before it
-
-    def started(k: int, m: int, instruction: str) -> None:
-        bar.append(tqdm(total=config.train.epochs, desc=f"{suite} task {task}", unit="epoch"))
-
-    def epoch_done(k: int, stats) -> None:
-        bar[0].set_postfix(loss=f"{stats.loss:.3f}")
-        bar[0].update(1)
-
-    trained = train_single(suite, task, data, out, config, overwrite, Events(started, epoch_done), architecture)
-    for b in bar:
-        b.close()
+    # t2s run's progress, drawn once the data are read: bad data or a taken --out fail before it
+    events = progress_events(config.train.epochs)
+    trained = train_single(suite, task, data, out, config, overwrite, events, architecture)
     (epochs,) = trained.results.train
     console.print(
         f"trained {len(trained.features[0].lengths)} demos ({sum(e['samples'] for e in epochs) // len(epochs)} "
