@@ -166,6 +166,7 @@ def test_train_then_eval_cli_writes_runs_that_record_everything(cli, small_demos
     assert wrong.returncode == 2 and "render profile" in wrong.stderr
     evaluated = cli("eval", str(run), "--episodes", "2", "--workers", "2")
     assert evaluated.returncode == 0, evaluated.stderr
+    assert "  episode 1: " in evaluated.stdout and "\r" not in evaluated.stdout + evaluated.stderr  # a log's lines
     report = json.loads((run / "eval.json").read_text())
     assert [r["episode"] for r in report["results"]] == [0, 1] and report["episodes"] == 2
     assert all(r["steps"] <= report["max_steps"] for r in report["results"])

@@ -60,13 +60,18 @@ def evaluate(
     trained = open_trained(run)  # not a run, or not trained: refused before any progress is drawn
     if render_profile is not None:
         check_same_render_profile(trained.features[0].render_profile, render_profile)
-    bar = tqdm(total=episodes or trained.config.eval.episodes, desc="evaluation", unit="episode")
+    # A bar on a terminal; off it (a log) a line an episode, as `t2s run` logs its epochs.
+    bar = tqdm(total=episodes or trained.config.eval.episodes, desc="evaluation", unit="episode",
+               disable=not console.is_terminal)
     wins = []
 
     def on_episode(result) -> None:
         wins.append(result.success)
         bar.set_postfix(success=f"{sum(wins)}/{len(wins)}")
         bar.update(1)
+        if bar.disable:
+            outcome = f"success in {result.steps} steps" if result.success else (result.failure or "failure")
+            tqdm.write(f"  episode {result.episode}: {outcome} ({sum(wins)}/{len(wins)} so far)")
 
     report = evaluate_single(run, episodes, workers, seed, overwrite, on_episode, video, first_state)
     bar.close()
