@@ -213,6 +213,12 @@ class RunResults:
             raise T2SError(f"{path} was written by another version of t2s ({err})") from None
 
 
+def eval_states(evaluation: dict) -> range:
+    """The init states a stored ``eval`` config rolls out (``first_state`` absent: 0)."""
+    first = evaluation.get("first_state", 0)
+    return range(first, first + evaluation["episodes"])
+
+
 def results_file(path: Path) -> Path:
     """A run directory's results.json, or ``path`` itself when it names the file."""
     path = Path(path)

@@ -20,7 +20,7 @@ from typing import Any
 from t2s import T2SError
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import profile as named_profile
-from t2s.lifelong.results import RunResults
+from t2s.lifelong.results import RunResults, eval_states
 from t2s.lifelong.sweep import cell_status, load_spec
 
 TIE = 1e-9  # AUCs closer than this are a tie (they are means of the same episode fractions)
@@ -55,12 +55,10 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
         if s.cell.task is not None:
             raise T2SError(f"{sweep} is a sweep of one-task runs (--each-task): choose on lifelong cells")
         run = RunResults.load(Path(sweep) / s.cell.name)
-        evaluation = run.config["eval"]
-        first = evaluation.get("first_state", 0)
-        states.add(range(first, first + evaluation["episodes"]))
+        states.add(eval_states(run.config["eval"]))
         value = s.cell.options.get(option, algorithm_class(s.cell.algo).option_defaults.get(option))
         values[value].append(run.metrics("final").auc)
-    _check_held_out(states, reported, sweep)
+    rolled = _held_out(states, reported, sweep)
     if len(values) < 2:
         raise T2SError(f"{sweep} has no cells that differ in {option!r} (values: {sorted(values, key=str)}): "
                        f"sweep it with --grid {option}=v1,v2,…")
@@ -71,11 +69,11 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
         raise T2SError(f"{option} values {', '.join(map(str, tied))} tie at AUC {100 * best:.1f}: break the tie "
                        "by a rule fixed beforehand (--near V: the numeric value nearest V)")
     chosen = min(tied, key=lambda v: (abs(v - near), v)) if len(tied) > 1 else tied[0]
-    (rolled,) = states
     return Choice(option, dict(values), chosen, rolled, reported)
 
 
-def _check_held_out(states: set[range], reported: range, sweep: Path) -> None:
+def _held_out(states: set[range], reported: range, sweep: Path) -> range:
+    """The one range of init states every cell rolled out, refused if it meets ``reported``."""
     if len(states) != 1:
         raise T2SError(f"the cells of {sweep} rolled out different init states "
                        f"({', '.join(f'{r.start}–{r.stop - 1}' for r in states)}): compare values on the same ones")
@@ -84,3 +82,4 @@ def _check_held_out(states: set[range], reported: range, sweep: Path) -> None:
         raise T2SError(f"the cells of {sweep} rolled out init states {rolled.start}–{rolled.stop - 1}, which include "
                        f"the reported runs' {reported.start}–{reported.stop - 1}: a value chosen there would be "
                        "selected on the reported episodes; sweep with --set eval.first_state=20")
+    return rolled

@@ -18,13 +18,13 @@ from t2s.files import write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
-from t2s.lifelong.results import RESULTS_FILE, RunResults, results_file
+from t2s.lifelong.results import RESULTS_FILE, RunResults, eval_states, results_file
 from t2s.report import plots
 from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
-from t2s.report.single_task import eval_states, is_single_task, single_task_md
+from t2s.report.single_task import is_single_task, single_task_md
 from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, row_labels, run_record, trainable_tokens
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")

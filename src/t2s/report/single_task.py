@@ -22,7 +22,7 @@ from __future__ import annotations
 import statistics
 from collections import defaultdict
 
-from t2s.lifelong.results import RunResults
+from t2s.lifelong.results import RunResults, eval_states
 from t2s.report.summary import mean_se
 
 INTRO = ("Success in % of one-task runs with the trained policy (mean ± standard error over seeds, n runs); "
@@ -39,12 +39,6 @@ STEPS_INTRO = ("Steps to success: the median (and the most) steps of the success
 
 def is_single_task(run: RunResults) -> bool:
     return len(run.task_ids) == 1
-
-
-def eval_states(evaluation: dict) -> range:
-    """The init states a stored ``eval`` config rolls out (``first_state`` absent: 0)."""
-    first = evaluation.get("first_state", 0)
-    return range(first, first + evaluation["episodes"])
 
 
 def _states(run: RunResults) -> range:
