@@ -322,7 +322,10 @@ def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_
             in text)
     assert "| 3 | 70 | 70 ± 10 (n=2) | 90 | 80 ± 20 (n=2) | +10 |" in text
     assert "| 8 |  | 90 | 80 | 90 | -10 |" in text
-    assert "| mean over tasks | 70.0 | 80.0 | 85.0 | 85.0 | 0.0 |" in text
+    # sequential has no run of task 8: the means compare every column on task 3, and say so
+    assert "| mean over tasks 3 | 70.0 | 70.0 | 90.0 | 80.0 | 10.0 |" in text
+    alone = write_report([singles[0], singles[2]], tmp_path / "alone").read_text()
+    assert "| mean over tasks | 85.0 |" in alone  # (80 + 90) / 2
     # Steps to success over both seeds' successes: 12 in 20 steps, 16 in 25: the median is 25 (the mean 23).
     assert "| 3 | 10 (max 10) of 30 | 25 (max 25) of 30 |" in text and "| 8 |  | 10 (max 10) of 30 |" in text
     assert len(_run_sections(text)) == 1  # the lifelong run's; each one-task run is one line

@@ -28,7 +28,8 @@ from t2s.report.summary import mean_se
 INTRO = ("Success in % of one-task runs with the trained policy (mean ± standard error over seeds, n runs); "
          "*lifelong*: the same method's diagonal r[m][m] for that task in the report's lifelong runs (`final` "
          "reading, mean over them); *single on those states*: the one-task runs' episodes from the lifelong "
-         "runs' init states only; Δ = lifelong − single on those states.")
+         "runs' init states only; Δ = lifelong − single on those states. The last row averages the tasks "
+         "that every column has, so its columns compare on the same tasks.")
 
 
 STEPS_INTRO = ("Steps to success: the median (and the most) steps of the successful episodes of each method's "
@@ -96,6 +97,17 @@ def _columns(method: str, states: range) -> tuple[str, str, str]:
     return f"{method} lifelong", f"{method} single on states {states.start}–{states.stop - 1}", f"{method} Δ"
 
 
+def _mean_row(rows: dict[int, dict[str, list[float]]], header: list[str]) -> str:
+    """The mean over the tasks every column has, so that columns compare on the same tasks
+    while a sweep is still filling them in."""
+    complete = [t for t, row in rows.items() if all(row.get(c) for c in header)]
+    if not complete:
+        return "| mean over tasks | (no task has every column yet) |"
+    means = [sum(mean_se(rows[t][c])[0] for t in complete) / len(complete) for c in header]
+    label = "mean over tasks" if len(complete) == len(rows) else f"mean over tasks {', '.join(map(str, complete))}"
+    return f"| {label} | " + " | ".join(f"{m:.1f}" for m in means) + " |"
+
+
 def single_task_md(runs: list[RunResults]) -> list[str]:
     """The report's single-task section (empty without one-task runs)."""
     single: dict[tuple[str, int, str], list[RunResults]] = defaultdict(list)
@@ -115,7 +127,7 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
         for m in compared:
             header += _columns(m, lifelong_states[(suite, m)])
         lines = [f"| {suite} task | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]
-        means: dict[str, list[float]] = defaultdict(list)  # column -> its per-task means, for the mean row
+        rows: dict[int, dict[str, list[float]]] = {}
         for task in tasks:
             row: dict[str, list[float]] = {}
             for m in methods:
@@ -127,14 +139,11 @@ def single_task_md(runs: list[RunResults]) -> list[str]:
                 if kept and alone:
                     lifelong, on_states, gap = _columns(m, states)
                     row[lifelong], row[on_states], row[gap] = kept, alone, [mean_se(kept)[0] - mean_se(alone)[0]]
-            for column, values in row.items():
-                if values:
-                    means[column].append(mean_se(values)[0])
+            rows[task] = row
             cells = [(f"{row[c][0]:+.0f}" if c.endswith(" Δ") else _cell(row[c])) if row.get(c) else ""
                      for c in header]
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
-        mean_row = [f"{sum(task_means) / len(task_means):.1f}" if (task_means := means.get(c)) else "" for c in header]
-        lines.append("| mean over tasks | " + " | ".join(mean_row) + " |")
+        lines.append(_mean_row(rows, header))
         ranges = ", ".join(f"{r.start}–{r.stop - 1}" for r in sorted(alone_states, key=lambda r: r.start))
         steps = [f"| {suite} task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
         steps += [f"| {task} | " + " | ".join(_steps_to_success(single.get((suite, task, m), [])) for m in methods)
