@@ -1,9 +1,9 @@
 """t2s: Tokenized Skill Scaling for lifelong robot imitation learning on LIBERO."""
 
-from t2s.blas import pin_blas_kernels
+from t2s.numerics import pin_kernels
 
 __version__ = "0.1.0"
-pin_blas_kernels()  # before numpy is first imported: the simulator's arithmetic, one path on every CPU
+pin_kernels()  # before numpy is first imported: the simulator's arithmetic, one path on every CPU
 
 
 class T2SError(Exception):

@@ -8,7 +8,7 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
-from t2s.blas import blas_kernels, cpuinfo
+from t2s.numerics import blas_kernels, cpuinfo, numpy_simd
 
 #: Distributions whose versions change what t2s produces.
 TRACKED_PACKAGES = (
@@ -51,19 +51,24 @@ def git_commit() -> str | None:
 
 @lru_cache(maxsize=1)
 def cpu_model() -> str:
-    """The processor's model name: torch's kernels, and numpy's where they are not pinned
-    (:mod:`t2s.blas`), take other floating-point paths on other processors, so a dataset or run
-    records which one made it."""
-    return cpuinfo("model name") or platform.processor() or platform.machine()
+    """The processor's model name, with its family, model and stepping where Linux tells them
+    (one model name covers several generations: "AMD EPYC"): torch's kernels, and numpy's where
+    they are not pinned (:mod:`t2s.numerics`), take other floating-point paths on other
+    processors, so a dataset or run records which one made it."""
+    name = cpuinfo("model name") or platform.processor() or platform.machine()
+    generation = [f"{field} {value}" for field in ("cpu family", "model", "stepping")
+                  if (value := cpuinfo(field)) is not None]
+    return f"{name} ({', '.join(generation)})" if generation else name
 
 
 def versions() -> dict[str, str | None]:
-    """Versions of the tracked packages, Python, the platform, the processor and the BLAS kernels."""
+    """Versions of the tracked packages, Python, the platform, the processor, and the kernels numpy ran."""
     info: dict[str, str | None] = {name: _version(name) for name in TRACKED_PACKAGES}
     info["python"] = platform.python_version()
     info["platform"] = platform.platform()
     info["cpu"] = cpu_model()
     info["blas_kernels"] = blas_kernels()
+    info["numpy_simd"] = numpy_simd()
     return info
 
 
