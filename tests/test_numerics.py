@@ -44,3 +44,29 @@ def test_importing_t2s_first_caps_numpys_dispatch_at_avx2_and_a_users_choice_is_
 def test_every_result_records_the_processor_and_the_kernels_it_ran():
     assert versions()["cpu"]
     assert _in_a_fresh_process(RECORDED, **USERS_CHOICE) == "Prescott F16C"  # what ran, not the pin
+
+
+# libero_goal 7's DART demo 30 (dataset seed 0, attempt 30) as the project's demos hold it:
+# made on two AVX2-only processors and, with the pin, on an AVX-512 one; with numpy's AVX-512
+# dispatch its recorded rotation actions differ from these in the last bit (1e-15).
+GOLDEN_ATTEMPT = ("libero_goal", 7, 30, "753c10c013f51dc0208f5d22cb6c0dfbde68d1962f678733efda7336cf4b27e3")
+
+
+@needs_avx2
+def test_an_expert_demo_is_bit_identical_to_the_one_every_earlier_processor_made():
+    import hashlib
+
+    import numpy as np
+
+    from t2s.envs import make_env
+    from t2s.envs.experts import rollout_expert
+    from t2s.seeding import demo_attempt_seed
+
+    suite, task, attempt, expected = GOLDEN_ATTEMPT
+    with make_env(suite, task, cameras=False, render_profile="fast", robot_init_noise=0.02) as env:
+        episode = rollout_expert(env, seed=demo_attempt_seed(0, task, attempt), action_noise=0.1)
+    digest = hashlib.sha256()
+    for array in (episode.states, episode.actions):
+        digest.update(np.ascontiguousarray(array, dtype=np.float64).data)
+    assert episode.success and len(episode.actions) == 73
+    assert digest.hexdigest() == expected, "the simulator's arithmetic took another path on this processor"
