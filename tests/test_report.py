@@ -400,3 +400,26 @@ def test_a_joint_run_shows_the_one_row_it_filled_and_its_loss_but_no_success_cur
     assert curves.shape[0] > 0.5 * curves.shape[1]  # the loss panel alone: no evaluation during training to plot
     height, width = mpimg.imread(next(report.parent.glob("*_matrix.png"))).shape[:2]
     assert height < width  # one row of three tasks: wider than tall
+
+
+def test_a_report_extended_with_a_run_it_keeps_a_copy_of_reads_the_run_in_the_copys_place(tmp_path: Path):
+    import shutil
+
+    from conftest import run_cli
+
+    t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
+    seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
+    write_report([t2s, seq], tmp_path / "report")
+    resumed = RunResults.load(t2s)  # the run went on after the report copied it (a sweep's cell, say)
+    resumed.provenance["resumed"] = [{"at_task": 2, "git_commit": "def"}]
+    resumed.save(t2s)
+    er = _run(tmp_path, "er", "er", 0, [[0.9], [0.7, 0.9]])
+    done = run_cli("report", str(tmp_path / "report"), str(er), str(t2s), "--out", str(tmp_path / "report"))
+    assert done.returncode == 0, done.stderr
+    kept = sorted(p.name for p in (tmp_path / "report" / "runs").iterdir())
+    assert kept == ["01_libero_goal_t2s_seed0", "02_libero_goal_sequential_seed0", "03_libero_goal_er_seed0"]
+    assert RunResults.load(tmp_path / "report/runs/01_libero_goal_t2s_seed0").provenance["resumed"]
+    # two directories of one run are still refused: neither is a report's copy
+    shutil.copytree(t2s, tmp_path / "t2s_copied")
+    done = run_cli("report", str(t2s), str(tmp_path / "t2s_copied"), "--out", str(tmp_path / "other"))
+    assert done.returncode != 0 and "are the same run" in done.stdout + done.stderr

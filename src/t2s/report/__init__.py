@@ -7,6 +7,6 @@ layer and the trainable fraction of the active tokens. It keeps a copy of each r
 (``stored_runs(report_dir)``), so a report can be rewritten or extended without the runs.
 """
 
-from t2s.report.report import stored_runs, write_report
+from t2s.report.report import stored_runs, with_runs_for_their_copies, write_report
 
-__all__ = ["stored_runs", "write_report"]
+__all__ = ["stored_runs", "with_runs_for_their_copies", "write_report"]

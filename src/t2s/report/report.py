@@ -242,6 +242,20 @@ def stored_runs(report_dir: Path) -> list[Path] | None:
     return sorted(kept, key=lambda d: (int(d.name.split("_")[0]) if d.name.split("_")[0].isdigit() else 0, d.name))
 
 
+def with_runs_for_their_copies(run_dirs: list[Path], copies: set[Path]) -> list[Path]:
+    """``run_dirs`` with each report's copy (one of ``copies``) that is given beside the run it
+    copies replaced, in its place, by that run, and the run's own place dropped.
+
+    A report extended with a sweep that is still filling keeps copies of the cells it read last
+    time; the cells themselves are as new as any copy (a resume appends), so they are the ones
+    to read. Two run directories of one run are left as they are (`write_report` refuses them).
+    """
+    identity = {d: RunResults.load(d).identity() for d in run_dirs}
+    live = {identity[d]: d for d in run_dirs if d not in copies}
+    substitutes = {live[identity[d]] for d in run_dirs if d in copies and identity[d] in live}
+    return [live.get(identity[d], d) if d in copies else d for d in run_dirs if d in copies or d not in substitutes]
+
+
 def _run_name(index: int, run: RunResults) -> str:
     task = f"_task{run.task_ids[0]}" if is_single_task(run) else ""
     return f"{index + 1:02d}_{run.suite}_{run.algo}{task}_seed{run.seed}"
