@@ -1,6 +1,6 @@
 """Shared fixtures. Environments are expensive (seconds to build): share them per module."""
 
-# First: importing t2s pins the simulator's BLAS kernels before numpy loads, as the CLI does.
+# First: importing t2s pins the simulator's numpy kernels before numpy loads, as the CLI does.
 import t2s  # noqa: F401, I001
 
 import hashlib
