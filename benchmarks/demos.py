@@ -38,7 +38,7 @@ from t2s.envs.libero_env import make_env
 from t2s.envs.render_profiles import RENDER_PROFILES
 from t2s.envs.suites import parse_task_ids
 from t2s.files import atomic_path, write_text
-from t2s.provenance import provenance
+from t2s.provenance import cpu_model, provenance
 from t2s.seeding import demo_attempt_seed
 
 SIZE = 128
@@ -129,11 +129,8 @@ def part_b(suite: str, task_ids: list[int], demos: int, workers: int, tmp: Path)
 
 
 def machine() -> dict:
-    with open("/proc/cpuinfo") as cpuinfo:
-        cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
-                   platform.processor())
-    return {"cpu": cpu, "cores": os.cpu_count(), "gl_renderer": renderer_string(), "python": platform.python_version(),
-            "load_average_at_start": os.getloadavg()}
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "gl_renderer": renderer_string(),
+            "python": platform.python_version(), "load_average_at_start": os.getloadavg()}
 
 
 def _loads(values) -> str:
