@@ -41,6 +41,7 @@ def test_importing_t2s_first_caps_numpys_dispatch_at_avx2_and_a_users_choice_is_
     assert _in_a_fresh_process(SIMD, NPY_DISABLE_CPU_FEATURES=USERS_CHOICE["NPY_DISABLE_CPU_FEATURES"]) == "F16C"
 
 
+@needs_avx2
 def test_every_result_records_the_processor_and_the_kernels_it_ran():
     assert versions()["cpu"]
     assert _in_a_fresh_process(RECORDED, **USERS_CHOICE) == "Prescott F16C"  # what ran, not the pin
