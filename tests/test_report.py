@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import matplotlib.image as mpimg
@@ -48,6 +50,11 @@ def _run(tmp: Path, name: str, algo: str, seed: int, rates: list[list[float]], t
     return tmp / name
 
 
+def _plain(text: str) -> str:
+    """``text`` without the episode-noise intervals after single runs' cells."""
+    return re.sub(r" \[-?\d+, -?\d+\]", "", text)
+
+
 def _run_sections(text: str) -> list[str]:
     """The report's per-run sections, in order."""
     return [part for part in text.split("\n## ")[1:] if ", seed " in part.splitlines()[0]]
@@ -63,7 +70,7 @@ def test_report_averages_seeds_and_writes_every_plot(tmp_path: Path):
     text = path.read_text()
     # FWT: seeds 0 and 1 give 85 and 65 -> mean 75, standard error 10; NBT 0 for both
     assert "| t2s | 75.0 ± 10.0 (n=2) | 0.0 ± 0.0 | " in text
-    assert "| sequential | 90.0 | 80.0 | 70.0 |" in text  # AUC: mean((90+10)/2, 90)
+    assert "| sequential | 90.0 | 80.0 | 70.0 |" in _plain(text)  # AUC: mean((90+10)/2, 90)
     sections = _run_sections(text)
     assert "Training 4 min; evaluation 4 min for the 4 evaluations rolled out; 1 of 5 evaluations were copied" \
         in sections[0]
@@ -107,8 +114,6 @@ def test_unfinished_runs_are_refused(tmp_path: Path):
 
 
 def test_report_json_records_every_run_with_every_diagonal_reading(tmp_path: Path):
-    import json
-
     t2s = _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]], tokens=True)
     seq = _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]])
     path = write_report([t2s, seq], tmp_path / "report")
@@ -150,12 +155,10 @@ def test_report_sets_each_maps_capacity_beside_the_twins(tmp_path: Path):
 
 
 def test_runs_with_other_algorithm_options_are_other_rows_never_averaged(tmp_path: Path):
-    import json
-
     runs = [_run(tmp_path, "mu09", "t2s", 0, [[0.8], [0.8, 0.9]]),
             _run(tmp_path, "mu05", "t2s", 0, [[0.4], [0.4, 0.5]], options={"mu": 0.5})]
     text = write_report(runs, tmp_path / "report").read_text()
-    assert "| t2s | 85.0 | 0.0 |" in text and "| t2s (mu=0.5) | 45.0 | 0.0 |" in text
+    assert "| t2s | 85.0 | 0.0 |" in _plain(text) and "| t2s (mu=0.5) | 45.0 | 0.0 |" in _plain(text)
     assert "## t2s (mu=0.5) on libero_goal, seed 0" in text
     records = json.loads((tmp_path / "report" / "report.json").read_text())["runs"]
     assert [r["algo_options"] for r in records] == [{}, {"mu": 0.5}]
@@ -187,8 +190,6 @@ def test_runs_of_one_method_that_differ_in_a_setting_are_refused_not_averaged_as
 
 
 def test_the_papers_numbers_follow_each_algorithms_rows_and_a_ledger_says_where_time_went(tmp_path: Path):
-    import json
-
     runs = [_run(tmp_path, "t2s_mu", "t2s", 0, [[0.8], [0.8, 0.9]], options={"mu": 0.5}),
             _run(tmp_path, "t2s", "t2s", 0, [[0.8], [0.8, 0.9]]),
             _run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]]),
@@ -224,7 +225,7 @@ def test_ablations_compare_runs_that_differ_in_one_setting_with_a_table_and_a_fi
     text = write_report(runs, tmp_path / "report").read_text()
     final = text.split("### Diagonal `final`")[1].split("###")[0]
     # Table I keeps the ablations apart: the other order is not a second seed of the usual one.
-    assert "| t2s | 75.0 ± 10.0 (n=2) |" in final and "| t2s · order 3,8 | 100.0 |" in final
+    assert "| t2s | 75.0 ± 10.0 (n=2) |" in final and "| t2s · order 3,8 | 100.0 [100, 100] |" in final
     section = text.split("## Ablations (T2S)")[1].split("## Time ledger")[0]
     mu = section.split("### libero_goal: mu")[1].split("###")[0]
     # final FWT: the usual runs 85 and 65 -> 75 ± 10; μ 0.5: 45 (the run with two changes left out)
@@ -256,6 +257,34 @@ def test_sanity_checks_mark_what_holds_and_what_contradicts_the_paper(tmp_path: 
     assert "- ✓ paper: er better than sequential on NBT (36 vs 70); here 10.0 vs 80.0" in section
     assert "er better than sequential on FWT" not in section and "sequential better than er on FWT" not in section
     assert "t2s" not in section and "multitask" not in section
+
+
+def test_a_single_runs_cells_carry_its_episode_noise_and_each_check_says_if_a_difference_exceeds_it(tmp_path: Path):
+    runs = [_run(tmp_path, "seq", "sequential", 0, [[0.9], [0.1, 0.9]]),   # NBT 80, FWT 90
+            _run(tmp_path, "er", "er", 0, [[0.6], [0.5, 0.6]]),            # NBT 10
+            _run(tmp_path, "ewc", "ewc", 0, [[0.9], [0.9, 0.9]]),          # FWT 90: a tie with sequential
+            _run(tmp_path, "t2s0", "t2s", 0, [[0.8], [0.8, 0.9]]),
+            _run(tmp_path, "t2s1", "t2s", 1, [[0.6], [0.6, 0.7]])]
+    text = write_report(runs, tmp_path / "report").read_text()
+    final = text.split("### Diagonal `final`")[1].split("###")[0]
+    cells = re.search(r"\| sequential \| 90\.0 \[(\d+), (\d+)\] \| 80\.0 \[(\d+), (\d+)\] \| 70\.0 \[(\d+), (\d+)\] \|",
+                      final)
+    assert cells, final
+    bounds = [int(v) for v in cells.groups()]
+    for (low, high), value in zip(zip(bounds[::2], bounds[1::2]), (90, 80, 70)):
+        assert low <= value <= high and low < high  # ten episodes of a 90 % task are not certain
+    assert "| t2s | 75.0 ± 10.0 (n=2) | 0.0 ± 0.0 | " in final  # seeds: their standard error instead
+    section = text.split("## Sanity checks")[1].split("\n## ")[0]
+    assert "- ✓ er forgets less than sequential: NBT 10.0 vs 80.0 (beyond episode noise" in section
+    assert "- ✗ paper: sequential better than ewc on FWT (55 vs 32); here 90.0 vs 90.0 (within episode noise" in section
+    # T2S's task-1 evaluation after task 2 copies the first one: one draw, so its NBT never moves
+    t2s_section = next(part for part in _run_sections(text) if part.startswith("t2s on libero_goal, seed 0"))
+    assert "final 85.0 [" in t2s_section and "/ 0.0 [0, 0] /" in t2s_section
+    records = json.loads((tmp_path / "report" / "report.json").read_text())["runs"]
+    for record in records:
+        for diag, metrics in record["metrics"].items():
+            low, high = record["episode_intervals"][diag]["fwt"]
+            assert low <= metrics["fwt"] <= high
 
 
 def test_sanity_checks_that_every_run_learned_from_the_same_demos(tmp_path: Path):
@@ -315,7 +344,7 @@ def test_one_task_runs_get_a_single_task_table_beside_the_lifelong_diagonal_not_
                _single(tmp_path, "q3s0", "sequential", 0, 3, ok * 14 + ko * 6)]  # 70 %
     lifelong = _run(tmp_path, "t2s", "t2s", 0, [[0.8], [0.8, 0.9]])  # task 8 first (80 %), then task 3 (90 %)
     text = write_report([*singles, lifelong], tmp_path / "report").read_text()
-    table_one = text.split("## Single-task success")[0]
+    table_one = _plain(text.split("## Single-task success")[0])
     assert "| t2s | 85.0 | " in table_one and "| sequential |" not in table_one  # one-task runs never averaged in
     assert "One-task runs of libero_goal roll out init states 0–19." in text
     assert ("| libero_goal task | sequential single | t2s single | t2s lifelong | t2s single on states 0–9 | t2s Δ |"
@@ -354,7 +383,7 @@ def test_a_report_keeps_its_runs_so_it_can_be_rewritten_and_extended_without_the
     done = run_cli("report", str(tmp_path / "report"), str(er), "--out", str(tmp_path / "more"))
     assert done.returncode == 0, done.stderr
     text = (tmp_path / "more" / "report.md").read_text()
-    assert "| t2s | 85.0 |" in text and "| sequential | 90.0 |" in text and "| er | 90.0 |" in text
+    assert all(row in _plain(text) for row in ("| t2s | 85.0 |", "| sequential | 90.0 |", "| er | 90.0 |"))
     assert len(list((tmp_path / "more" / "runs").iterdir())) == 3
 
 
@@ -394,7 +423,7 @@ def test_a_joint_run_shows_the_one_row_it_filled_and_its_loss_but_no_success_cur
     text = report.read_text()
     assert "| 1–3 | 40 | 100 | 70 |" in text
     assert "| 1 |  |" not in text and "| 3 | 40" not in text  # no empty rows, nor a row named after one task
-    assert "| multitask | 70.0 | – | – |" in text  # its mean final success, no transfer metrics
+    assert "| multitask | 70.0 | – | – |" in _plain(text)  # its mean final success, no transfer metrics
     assert stage_losses(run) == {"1–3": [0.1]}  # one stage, labelled by its tasks
     curves = mpimg.imread(next(report.parent.glob("*_curves.png")))
     assert curves.shape[0] > 0.5 * curves.shape[1]  # the loss panel alone: no evaluation during training to plot

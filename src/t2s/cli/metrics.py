@@ -20,12 +20,14 @@ def metrics(
     diag: str = typer.Option("final", "--diag", help="r[m][m]: final, epoch1 (the T2S paper's FWT) or libero."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON (rates as fractions)."),
 ) -> None:
-    """Forward transfer, negative backward transfer and area under the success curve."""
+    """Forward transfer, negative backward transfer and area under the success curve; for a run,
+    each with its 95 % episode-noise interval (its evaluations' episodes resampled)."""
     from t2s.lifelong.results import metrics_of
 
     result = metrics_of(path, diag)
+    bounds = _episode_intervals(path, diag)
     if as_json:
-        print(json.dumps(result.to_dict(), indent=2))
+        print(json.dumps({**result.to_dict(), "episode_interval": bounds}, indent=2))
         return
     table = Table(title=f"{path} (diagonal: {result.diag}; success %)")
     for column in ("task", "FWT", "NBT", "AUC"):
@@ -34,4 +36,26 @@ def metrics(
         table.add_row(str(row.task + 1), _pct(row.fwt), _pct(row.nbt), _pct(row.auc))  # counted from 1, as every table
     table.add_row("[bold]all[/]", f"[bold]{_pct(result.fwt)}[/]", f"[bold]{_pct(result.nbt)}[/]",
                   f"[bold]{_pct(result.auc)}[/]")
+    if bounds:
+        table.add_row("95 % episode interval", *(_range(bounds[key]) for key in ("fwt", "nbt", "auc")))
     print_table(table)
+
+
+def _episode_intervals(path: Path, diag: str) -> dict[str, list[float] | None] | None:
+    """{fwt, nbt, auc: [low, high]} over the run's episode resamples; None for a plain matrix,
+    which has no episodes to resample."""
+    from t2s import T2SError
+    from t2s.lifelong.bootstrap import resample
+    from t2s.lifelong.results import RunResults
+    from t2s.report.summary import row_intervals
+
+    try:
+        run = RunResults.load(path)
+    except T2SError:  # metrics_of read it: a plain success matrix
+        return None
+    bounds = row_intervals(resample(run), diag)
+    return {key: None if b is None else list(b) for key, b in zip(("fwt", "nbt", "auc"), bounds)}
+
+
+def _range(bounds: list[float] | None) -> str:
+    return "–" if bounds is None else f"[{100 * bounds[0]:.1f}, {100 * bounds[1]:.1f}]"

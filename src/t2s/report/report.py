@@ -16,6 +16,7 @@ from pathlib import Path
 from t2s import T2SError
 from t2s.files import write_text
 from t2s.lifelong.algorithms import algorithm_class
+from t2s.lifelong.bootstrap import DRAWS, resample
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RESULTS_FILE, RunResults, eval_states, results_file
@@ -25,37 +26,63 @@ from t2s.report.paper import NOTE as PAPER_NOTE
 from t2s.report.paper import TABLE_I, paper_cells
 from t2s.report.sanity import sanity_md
 from t2s.report.single_task import is_single_task, single_task_md
-from t2s.report.summary import DIAG_MEANINGS, mean_se, metrics_by_diag, row_labels, run_record, trainable_tokens
+from t2s.report.summary import (
+    DIAG_MEANINGS,
+    mean_se,
+    row_intervals,
+    row_labels,
+    row_values,
+    run_record,
+    trainable_tokens,
+)
 
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_spatial")
 RUNS_DIR = "runs"  # REPORT/runs/<name>/results.json: the report's copy of each run it read
 
 
-def _mean_se(values: list[float | None]) -> str:
+def _cell(values: list[float | None], bounds: tuple[float, float] | None = None) -> str:
+    """Mean ± SE over runs in %; a single run's value with its episode-noise interval, if given."""
     percents = [100 * v for v in values if v is not None]
     if not percents:
         return "–"
     mean, se = mean_se(percents)
-    return f"{mean:.1f}" if len(percents) == 1 else f"{mean:.1f} ± {se:.1f}"
+    if len(percents) > 1:
+        return f"{mean:.1f} ± {se:.1f}"
+    return f"{mean:.1f}" if bounds is None else f"{mean:.1f} {_bracket(bounds)}"
 
 
-def _row_metrics(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
+def _bracket(bounds: tuple[float, float]) -> str:
+    return f"[{100 * bounds[0]:.0f}, {100 * bounds[1]:.0f}]"
+
+
+def _noise_md(run: RunResults, intervals: dict[str, list[tuple[float, float] | None]]) -> list[str]:
+    """A run's FWT / NBT / AUC under each reading with their episode-noise intervals: Table I
+    gives a row of several seeds as mean ± SE, so each seed's own numbers are here."""
     if run.joint:
-        return run.final_success(), None, None
-    m = metrics_by_diag(run)[diag]  # None: the run lacks the evaluations this reading needs
-    return (None, None, None) if m is None else (m["fwt"], m["nbt"], m["auc"])
+        return []
+    readings = []
+    for diag, bounds in intervals.items():
+        values = row_values(run, diag)
+        if values[0] is None:
+            continue
+        cells = ["–" if v is None or b is None else f"{100 * v:.1f} {_bracket(b)}" for v, b in zip(values, bounds)]
+        readings.append(f"{diag} {' / '.join(cells)}")
+    return [f"FWT / NBT / AUC, each with its 95 % episode-noise interval: {'; '.join(readings)}.", ""]
 
 
-def table_one(runs: list[RunResults], diag: str) -> str:
-    """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs; after
-    each algorithm's rows, the paper's numbers for it (``t2s.report.paper``)."""
-    groups: dict[tuple[str, str], list[tuple]] = defaultdict(list)
+def table_one(runs: list[RunResults], diag: str,
+              intervals: list[dict[str, list[tuple[float, float] | None]]] | None = None) -> str:
+    """Markdown table: algorithms as rows, FWT / NBT / AUC per suite, mean ± SE over runs (a row
+    of one run: its value and, from ``intervals`` (per run, per diag), its episode-noise
+    interval); after each algorithm's rows, the paper's numbers for it (``t2s.report.paper``)."""
+    groups: dict[tuple[str, str], list[int]] = defaultdict(list)
     base: dict[str, str] = {}  # row label -> the algorithm it runs
     profiles = {run.config.get("profile") for run in runs}
-    for run, label in zip(runs, row_labels(runs)):  # other options, orders or profiles: other rows
+    for index, (run, label) in enumerate(zip(runs, row_labels(runs))):  # other options, orders or profiles: other rows
         row = label + (f" · {run.config.get('profile')}" if len(profiles) > 1 else "")
-        groups[(row, run.suite)].append(_row_metrics(run, diag))
+        groups[(row, run.suite)].append(index)
         base[row] = run.algo
+    values = [row_values(run, diag) for run in runs]
     suites = sorted({s for _, s in groups}, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else 9, s))
     rows = sorted(base, key=lambda r: (base[r], r))
     header = "| algorithm | " + " | ".join(f"{s} FWT ↑ | NBT ↓ | AUC ↑" for s in suites) + " |"
@@ -64,9 +91,12 @@ def table_one(runs: list[RunResults], diag: str) -> str:
         cells = []
         for suite in suites:
             found = groups.get((row, suite), [])
-            cells += [_mean_se([r[i] for r in found]) for i in range(3)] if found else ["", "", ""]
-            if found:
-                cells[-3] += f" (n={len(found)})" if len(found) > 1 else ""
+            if not found:
+                cells += ["", "", ""]
+                continue
+            bounds = intervals[found[0]][diag] if intervals and len(found) == 1 else [None] * 3
+            cells += [_cell([values[r][k] for r in found], bounds[k]) for k in range(3)]
+            cells[-3] += f" (n={len(found)})" if len(found) > 1 else ""
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
         last_of_algo = i + 1 == len(rows) or base[rows[i + 1]] != base[row]
         if last_of_algo and base[row] in TABLE_I:
@@ -175,21 +205,27 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     out = Path(out)
     _check_kept_runs_included(runs, out)
     out.mkdir(parents=True, exist_ok=True)
-    lifelong = [r for r in runs if not is_single_task(r)]
+    names = [_run_name(i, run) for i, run in enumerate(runs)]
+    by_name = {name: run for name, run in zip(names, runs) if not is_single_task(run)}
+    lifelong = list(by_name.values())
+    draws = {name: resample(run) for name, run in by_name.items()}  # episode noise (t2s.lifelong.bootstrap)
+    intervals = {name: {diag: row_intervals(d, diag) for diag in DIAGS} for name, d in draws.items()}
     parts = [
         "# t2s report", "",
         "Success rates in %. FWT, NBT and AUC under each reading of the diagonal r[m][m] (`t2s metrics "
         "--diag`); the off-diagonal entries are always the evaluations after each task was finished. NBT "
         "averages tasks 1..M−1; mean ± standard error where several runs share suite, algorithm, its "
-        "options and profile. "
+        "options and profile; a row of one run gives in brackets its 95 % episode-noise interval "
+        f"({DRAWS} bootstrap resamples of every evaluation's episodes: how far the same policies' "
+        "numbers move on other episodes; blind to training noise, which only several seeds show). "
         "Multitask rows give the mean final success in the FWT column (no transfer metrics). " + PAPER_NOTE, "",
     ]
     for diag in DIAGS if lifelong else ():
-        parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "", table_one(lifelong, diag), ""]
-    parts += sanity_md(lifelong)
+        parts += [f"### Diagonal `{diag}`: {DIAG_MEANINGS[diag]}", "",
+                  table_one(lifelong, diag, list(intervals.values())), ""]
+    parts += sanity_md(lifelong, list(draws.values()))
     parts += single_task_md(runs)
     parts += _single_task_runs_md(run_dirs, runs)
-    names = [_run_name(i, run) for i, run in enumerate(runs)]
     for name, run_dir, run in zip(names, run_dirs, runs):
         if is_single_task(run):
             continue
@@ -207,6 +243,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
             f"task order {run.task_ids}; t2s commit `{run.provenance.get('git_commit')}`.", "",
             *[f"**Warning**: {message}." for message in run.warnings], *([""] if run.warnings else []),
             _matrix_md(run), "",
+            *_noise_md(run, intervals[name]),
             *_tokens_md(run),
             *_invariant_md(run),
             *_discovery_md(run),
@@ -226,7 +263,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     _store_runs(run_dirs, names, out)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
-    records = [{**run_record(d, r), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
+    records = [{**run_record(d, r, draws.get(name)), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
                for name, d, r in zip(names, run_dirs, runs)]
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")

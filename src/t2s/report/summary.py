@@ -3,7 +3,7 @@
 One record per run, plain JSON, so a sweep, a notebook or another paper's table can read
 the numbers without this package: suite, algorithm, seed, profile, commit, the resolved
 config, the success matrix (fractions), episodes per evaluation, FWT / NBT / AUC under each
-diagonal reading, and for T2S the trainable share of its tokens.
+diagonal reading with its episode-noise interval, and for T2S the trainable share of its tokens.
 """
 
 from __future__ import annotations
@@ -13,7 +13,10 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from t2s import T2SError
+from t2s.lifelong.bootstrap import interval
 from t2s.lifelong.metrics import DIAGS
 from t2s.lifelong.results import RunResults
 
@@ -57,15 +60,38 @@ def mean_se(values: list[float]) -> tuple[float, float]:
 
 def metrics_by_diag(run: RunResults) -> dict[str, dict[str, float | None] | None]:
     """{diag: {fwt, nbt, auc}} as fractions; None where a run cannot give that reading."""
-    out: dict[str, dict[str, float | None] | None] = {}
-    for diag in DIAGS:
-        try:
-            m = run.metrics(diag)
-        except T2SError:
-            out[diag] = None
-            continue
-        out[diag] = {"fwt": m.fwt, "nbt": m.nbt, "auc": m.auc}
-    return out
+    return {diag: _metrics(run, diag) for diag in DIAGS}
+
+
+def _metrics(run: RunResults, diag: str) -> dict[str, float | None] | None:
+    try:
+        m = run.metrics(diag)
+    except T2SError:
+        return None
+    return {"fwt": m.fwt, "nbt": m.nbt, "auc": m.auc}
+
+
+def row_values(run: RunResults, diag: str) -> tuple[float | None, float | None, float | None]:
+    """A run's FWT, NBT and AUC in Table I under ``diag``: a joint run's mean final success in
+    the FWT column; None where the run cannot give that reading."""
+    if run.joint:
+        return run.final_success(), None, None
+    m = _metrics(run, diag)
+    return (None, None, None) if m is None else (m["fwt"], m["nbt"], m["auc"])
+
+
+def row_intervals(draws: list[RunResults], diag: str) -> list[tuple[float, float] | None]:
+    """The 95 % episode-noise interval of each of ``row_values`` over a run's resamples
+    (``t2s.lifelong.bootstrap.resample``); None where the run has no such value."""
+    values = np.array([[np.nan if v is None else v for v in row_values(d, diag)] for d in draws], dtype=float)
+    return [None if np.isnan(column).all() else interval(column) for column in values.T]
+
+
+def episode_intervals(draws: list[RunResults]) -> dict[str, dict[str, list[float] | None]]:
+    """{diag: {fwt, nbt, auc: [low, high] or None}} over a run's resamples: report.json's record."""
+    return {diag: {key: None if bounds is None else list(bounds)
+                   for key, bounds in zip(("fwt", "nbt", "auc"), row_intervals(draws, diag))}
+            for diag in DIAGS}
 
 
 def trainable_tokens(run: RunResults) -> dict[str, Any] | None:
@@ -95,8 +121,9 @@ def trainable_tokens(run: RunResults) -> dict[str, Any] | None:
     return {"per_task": per_task, "mean": mean, "paper_mean": PAPER_TRAINABLE_TOKENS}
 
 
-def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
-    """The report.json entry of one finished run."""
+def run_record(run_dir: Path, run: RunResults, draws: list[RunResults] | None = None) -> dict[str, Any]:
+    """The report.json entry of one finished run; with its resamples (``draws``), the
+    episode-noise interval of every metric."""
     config = run.config
     record = {
         "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "algo_options": run.algo_options,
@@ -108,6 +135,8 @@ def run_record(run_dir: Path, run: RunResults) -> dict[str, Any]:
         "mean_final_success": run.final_success(),
         "time": run.time_ledger(),
     }
+    if draws:
+        record["episode_intervals"] = episode_intervals(draws)
     tokens = trainable_tokens(run)
     if tokens is not None:
         record["trainable_tokens"] = tokens
