@@ -288,11 +288,15 @@ def test_choose_takes_the_highest_auc_off_the_reported_states_a_tie_going_to_the
     assert choice.chosen == 1 and choice.mean(10) == pytest.approx(0.7) and choice.states.start == 20
     with pytest.raises(T2SError, match="tie at AUC 70.0"):
         choose_option(tie, "policy")  # no rule to break it: refused, not guessed
-    assert choose_option(sweep(tmp_path / "clear", {0.1: 8, 1: 7, 10: 2}, held_out), "policy", near=1).chosen == 0.1
+    clear = choose_option(sweep(tmp_path / "clear", {0.1: 8, 1: 7, 10: 1}, held_out), "policy", near=1)
+    assert clear.chosen == 0.1
+    # each value's AUC with its episode noise: 8 and 7 of 10 overlap, 8 and 1 of 10 do not
+    (low8, high8), (low7, high7), (low1, high1) = (clear.intervals[v] for v in (0.1, 1, 10))
+    assert low8 <= 0.8 <= high8 and low7 < high8 and high1 < low8
     with pytest.raises(T2SError, match="which include the reported runs'"):
         choose_option(sweep(tmp_path / "reported", {0.1: 8, 1: 7}, []), "policy", near=1)
     with pytest.raises(T2SError, match="1 cell.* not finished"):
         choose_option(sweep(tmp_path / "part", {0.1: 8, 1: None}, held_out), "policy", near=1)
     printed = cli("sweep", "choose", str(tie), "--option", "policy", "--near", "1")
     assert printed.returncode == 0, printed.stderr
-    assert "chosen: policy=1 " in printed.stdout.replace("\n", " ")
+    assert "chosen: policy=1 " in printed.stdout.replace("\n", " ") and "episode interval" in printed.stdout

@@ -125,11 +125,12 @@ def choose(
 
     choice = choose_option(out, option, near)
     table = Table(title=f"{option}: AUC (final reading) on init states {choice.states.start}–{choice.states.stop - 1}")
-    for column in (option, "cells", "AUC %", ""):
+    for column in (option, "cells", "AUC %", "95 % episode interval", ""):
         table.add_column(column)
     for value in sorted(choice.values, key=lambda v: (str(type(v)), v)):
+        low, high = choice.intervals[value]
         table.add_row(str(value), str(len(choice.values[value])), f"{100 * choice.mean(value):.1f}",
-                      "chosen" if value == choice.chosen else "")
+                      f"[{100 * low:.1f}, {100 * high:.1f}]", "chosen" if value == choice.chosen else "")
     print_table(table)
     console.print(f"chosen: {option}={choice.chosen} (the reported runs roll out init states "
                   f"{choice.reported.start}–{choice.reported.stop - 1}, which this sweep did not); run it with "

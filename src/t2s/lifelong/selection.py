@@ -6,7 +6,9 @@ the sweep rolls out other init states (``--set eval.first_state=20``: states 20�
 every reported run rolls out 0–9), and the value is read off it by a rule fixed before its
 results are: the highest AUC (``final`` reading, mean over the value's cells), a tie going to
 the value nearest a given one (the option's default). ``choose_option`` refuses a sweep that
-is not finished or whose cells rolled out any of the reported states.
+is not finished or whose cells rolled out any of the reported states. Each value's AUC comes
+with its episode-noise interval (``t2s.lifelong.bootstrap``), so a reader sees whether the
+sweep could tell the values apart or the rule only broke a tie of noise.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 
 from t2s import T2SError
 from t2s.lifelong.algorithms import algorithm_class
+from t2s.lifelong.bootstrap import DRAWS, interval, resample
 from t2s.lifelong.config import profile as named_profile
 from t2s.lifelong.results import RunResults, eval_states
 from t2s.lifelong.sweep import cell_status, load_spec
@@ -33,6 +36,7 @@ class Choice:
     chosen: Any
     states: range  # the init states the sweep's cells rolled out
     reported: range  # the init states the reported runs roll out, which the sweep's did not
+    intervals: dict[Any, tuple[float, float]]  # each value -> its mean AUC's 95 % episode-noise interval
 
     def mean(self, value: Any) -> float:
         return statistics.fmean(self.values[value])
@@ -49,7 +53,7 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
         raise T2SError(f"{len(unfinished)} cell(s) of {sweep} are not finished ({', '.join(unfinished)}): a value "
                        "chosen on part of the sweep could change; finish it first (rerun its `t2s sweep` command)")
     reported = range(named_profile(spec.profile).eval.episodes)
-    values: dict[Any, list[float]] = defaultdict(list)
+    runs: dict[Any, list[RunResults]] = defaultdict(list)
     states: set[range] = set()
     for s in statuses:
         if s.cell.task is not None:
@@ -57,8 +61,9 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
         run = RunResults.load(Path(sweep) / s.cell.name)
         states.add(eval_states(run.config["eval"]))
         value = s.cell.options.get(option, algorithm_class(s.cell.algo).option_defaults.get(option))
-        values[value].append(run.metrics("final").auc)
+        runs[value].append(run)
     rolled = _held_out(states, reported, sweep)
+    values = {value: [run.metrics("final").auc for run in of_value] for value, of_value in runs.items()}
     if len(values) < 2:
         raise T2SError(f"{sweep} has no cells that differ in {option!r} (values: {sorted(values, key=str)}): "
                        f"sweep it with --grid {option}=v1,v2,…")
@@ -69,7 +74,14 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
         raise T2SError(f"{option} values {', '.join(map(str, tied))} tie at AUC {100 * best:.1f}: break the tie "
                        "by a rule fixed beforehand (--near V: the numeric value nearest V)")
     chosen = min(tied, key=lambda v: (abs(v - near), v)) if len(tied) > 1 else tied[0]
-    return Choice(option, dict(values), chosen, rolled, reported)
+    intervals = {value: _auc_interval(of_value) for value, of_value in runs.items()}
+    return Choice(option, values, chosen, rolled, reported, intervals)
+
+
+def _auc_interval(runs: list[RunResults]) -> tuple[float, float]:
+    """The 95 % episode-noise interval of the runs' mean AUC (``final`` reading)."""
+    draws = [resample(run) for run in runs]
+    return interval([statistics.fmean(d[b].metrics("final").auc for d in draws) for b in range(DRAWS)])
 
 
 def _held_out(states: set[range], reported: range, sweep: Path) -> range:
