@@ -43,6 +43,11 @@ def test_cache_holds_every_frame_encoded_and_the_benchmark_instruction(built):
         np.testing.assert_allclose(getattr(features, cam), expected, rtol=2e-3, atol=2e-3)
     proprio = np.concatenate([np.concatenate([d.obs["joint_states"], d.obs["gripper_states"]], 1) for d in demos])
     np.testing.assert_allclose(features.proprio, proprio, rtol=1e-6)
+    ee_pos = np.concatenate([d.obs["ee_pos"] for d in demos])
+    np.testing.assert_allclose(features.ee_pos, ee_pos, rtol=1e-6)
+    assert features.with_proprio("joints") is features
+    np.testing.assert_allclose(features.with_proprio("joints+ee_pos").proprio, np.concatenate([proprio, ee_pos], 1),
+                               rtol=1e-6)
     np.testing.assert_allclose(features.actions, np.concatenate([d.actions for d in demos]), rtol=1e-6)
     task = get_task(SMALL_SUITE, SMALL_TASK)
     assert features.instruction == task.language  # the benchmark's wording (LIBERO conditions on it)
@@ -171,6 +176,18 @@ def test_interrupted_build_resumes_at_the_first_unfinished_demo(small_demos: Pat
     second = features.episode_starts[1]
     assert (np.all(np.isfinite(features.agentview[second:]))
             and np.abs(features.agentview[second:].astype(np.float32)).sum() > 0)
+
+
+def test_a_cache_from_before_the_end_effector_was_cached_asks_for_a_rebuild_only_when_it_is_wanted(built, tmp_path):
+    data, cache = built
+    [features] = load_features(data, cache)
+    old = tmp_path / features.path.name
+    shutil.copytree(features.path, old)
+    (old / "ee_pos.npy").unlink()
+    older = open_features(old)
+    assert older.ee_pos is None and older.with_proprio("joints") is older  # LIBERO's inputs: still read
+    with pytest.raises(T2SError, match="end effector.*t2s features build"):
+        older.with_proprio("joints+ee_pos")
 
 
 def test_damaged_cache_is_a_clear_error(built, tmp_path: Path):

@@ -206,6 +206,31 @@ def test_a_checkpoint_from_before_the_std_floor_existed_loads_with_the_floor_it_
     assert RunConfig.from_dict(stored).policy.min_std == 1e-4
 
 
+def test_a_run_and_checkpoint_from_before_proprio_read_as_libero_s_joints_and_a_width_that_does_not_fit_is_refused(
+        tmp_path):
+    """Older versions stored ``proprio_dim`` (9: joints and gripper) where ``proprio`` now sets it."""
+    stored = profile("smoke").to_dict()
+    del stored["policy"]["proprio"]
+    stored["policy"]["proprio_dim"] = 9
+    old = RunConfig.from_dict(stored)
+    assert old.policy.proprio == "joints" and old.policy.proprio_dim == 9 and profile("smoke").differences(old) == []
+    policy = LinearPolicy(config())
+    path = policy.save(tmp_path / "policy.pt")
+    state = torch.load(path, weights_only=False)
+    extra = state["state_dict"]["_extra_state"]["config"]
+    del extra["proprio"]
+    extra["proprio_dim"] = 9
+    torch.save(state, path)
+    assert LinearPolicy.load(path).config.proprio == "joints"
+    stored["policy"]["proprio_dim"] = 12
+    with pytest.raises(T2SError, match="proprio_dim=12"):
+        RunConfig.from_dict(stored)
+    wider = T2SPolicy(config(proprio="joints+ee_pos"), num_tasks=1)
+    wider.add_task(0, instructions(1, seed=5)[0])
+    batch = wider.dummy_batch(2, wider.config.history, seed=1)
+    assert batch["proprio"].shape[-1] == 12 and outputs(wider, batch, 0)["means"].shape[0] == 2
+
+
 def test_a_t2s_run_from_before_key_std_existed_reads_as_tokenformers_keys_and_resumes(tmp_path):
     """Older versions drew l2_gelu keys at Tokenformer's 0.02: an old run's config reads as
     that (so a sweep does not take it for today's recipe), and its checkpoint, whose keys

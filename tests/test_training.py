@@ -202,3 +202,24 @@ def test_the_linear_twin_trains_and_evaluates_through_the_same_commands(cli, sma
     (video,) = (tmp_path / "videos").iterdir()
     assert video.name == f"ep000-{'success' if episode['success'] else 'fail'}.mp4"
     assert video_frames(video) == episode["steps"] + 1  # the reset's observation, then one per step
+
+
+@pytest.mark.slow
+def test_a_policy_that_also_takes_the_end_effector_position_trains_and_acts_on_it(cli, small_demos: Path,
+                                                                                 tmp_path: Path):
+    run = tmp_path / "ee"
+    assert cli("features", "build", "--data", str(small_demos)).returncode == 0
+    args = ("train", "--suite", SMALL_SUITE, "--task", str(SMALL_TASK), "--data", str(small_demos),
+            "--out", str(run), "--profile", "smoke", "--set", "train.epochs=1")
+    unknown = cli(*args, "--set", "policy.proprio=ee")
+    assert unknown.returncode == 2 and "joints+ee_pos" in unknown.stderr  # the choices, named
+    assert cli(*args, "--set", "policy.proprio=joints+ee_pos").returncode == 0
+    stored = json.loads((run / "results.json").read_text())["config"]["policy"]
+    assert stored["proprio"] == "joints+ee_pos" and "proprio_dim" not in stored
+    assert open_trained(run).algo.policy.config.proprio_dim == 12
+    trained = torch.load(run / "checkpoints" / "task_0.pt", weights_only=False)["policy"]
+    with DemoFile(next(small_demos.glob("*_demo.hdf5"))) as demos:
+        ee_pos = np.concatenate([d.obs["ee_pos"] for d in demos])
+    np.testing.assert_allclose(trained["proprio_mean"][9:].numpy(), ee_pos.mean(0), rtol=1e-4)  # fitted on it
+    evaluated = cli("eval", str(run), "--episodes", "1", "--workers", "1")  # the workers send ee_pos too
+    assert evaluated.returncode == 0, evaluated.stderr

@@ -12,6 +12,8 @@ encoder or a task's new wording can never be read stale (it simply has another k
         agentview.npy       (steps, *feature shape) float16, memory-mapped
         eye_in_hand.npy     same, the wrist camera
         proprio.npy         (steps, 9) float32: joint_states 7 + gripper_states 2
+        ee_pos.npy          (steps, 3) float32: the end effector's position (caches from before
+                            it lack it: ``policy.proprio=joints+ee_pos`` asks for a rebuild)
         actions.npy         (steps, 7) float32
         language.npy        (384,) float32: the instruction's embedding
         agentview_views.npy   (views, steps, *feature shape) float16: augmented views of each
@@ -33,7 +35,7 @@ import functools
 import json
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from hashlib import sha256
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -54,6 +56,10 @@ CACHE_FORMAT = "t2s-features/1"
 VisualForm = Literal["pooled", "map"]
 CAMERAS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
 PROPRIO_KEYS = ("joint_states", "gripper_states")
+#: What each ``PolicyConfig.proprio`` feeds the policy, in order (demo file obs keys): LIBERO's
+#: joints and gripper, or those and the end effector's position.
+PROPRIO_SOURCES: dict[str, tuple[str, ...]] = {"joints": PROPRIO_KEYS, "joints+ee_pos": (*PROPRIO_KEYS, "ee_pos")}
+ProprioKind = Literal["joints", "joints+ee_pos"]
 CACHE_DIR_NAME = "features"
 PARTIAL_SUFFIX = ".partial"
 
@@ -70,6 +76,17 @@ class TaskFeatures:
     actions: np.ndarray
     language: np.ndarray
     views: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (views, steps, ...)
+    ee_pos: np.ndarray | None = None  # None in caches built before it was cached
+
+    def with_proprio(self, kind: ProprioKind) -> TaskFeatures:
+        """These features with ``proprio`` as the policy of ``PolicyConfig.proprio`` = ``kind``
+        takes it (``PROPRIO_SOURCES``), so training and its statistics read one array."""
+        if kind == "joints":
+            return self
+        if self.ee_pos is None:
+            raise T2SError(f"{self.path}: this feature cache was built before it held the end effector's position "
+                           f"(policy.proprio={kind}); delete the directory and run `t2s features build` again")
+        return replace(self, proprio=np.concatenate([self.proprio, self.ee_pos], axis=1))
 
     @property
     def num_views(self) -> int:
@@ -279,9 +296,10 @@ def _resume_point(partial: Path, meta: dict[str, Any]) -> int:
 
 
 def _write_small_arrays(demos: DemoFile, partial: Path, embedding: np.ndarray) -> None:
-    read = [demos.read(i, keys=list(PROPRIO_KEYS)) for i in range(len(demos))]
+    read = [demos.read(i, keys=[*PROPRIO_KEYS, "ee_pos"]) for i in range(len(demos))]
     arrays = {
         "proprio": np.concatenate([np.concatenate([d.obs[k] for k in PROPRIO_KEYS], axis=1) for d in read]),
+        "ee_pos": np.concatenate([d.obs["ee_pos"] for d in read]),
         "actions": np.concatenate([d.actions for d in read]),
         "language": embedding,
     }
@@ -323,6 +341,8 @@ def open_features(path: Path) -> TaskFeatures:
         arrays = {name: np.load(path / f"{name}.npy", mmap_mode="r" if name in CAMERAS else None)
                   for name in (*CAMERAS, "proprio", "actions", "language")}
         views = {cam: np.load(path / f"{cam}_views.npy", mmap_mode="r") for cam in CAMERAS} if meta.get("views") else {}
+        if (path / "ee_pos.npy").is_file():
+            arrays["ee_pos"] = np.load(path / "ee_pos.npy")
     except (OSError, ValueError) as err:
         raise T2SError(f"{path}: the feature cache is damaged ({err}); delete this directory and "
                        "run `t2s features build` again") from None

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from t2s import T2SError
-from t2s.data.features import VisualForm
+from t2s.data.features import PROPRIO_SOURCES, VisualForm
 from t2s.envs.libero_env import OBS_SOURCES
 from t2s.envs.step_timing import StepTimer
 from t2s.seeding import stream_seed
@@ -38,8 +38,8 @@ from t2s.threads import flush_denormals, torch_threads
 SETTLE_STEPS = 5
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])
 CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")  # in the order the policy takes them
-#: What a worker sends back per step: the policy's inputs, nothing else.
-POLICY_OBS = (*CAMERAS, "joint_states", "gripper_states")
+#: What a worker sends back per step: the policy's inputs (any ``PolicyConfig.proprio``), nothing else.
+POLICY_OBS = (*CAMERAS, *dict.fromkeys(key for keys in PROPRIO_SOURCES.values() for key in keys))
 
 
 @dataclass(frozen=True)
@@ -427,6 +427,7 @@ class PolicyActor:
         self.binary_gripper, self.threads, self.seed = binary_gripper, threads, seed
         self.histories: dict[int, Any] = {}
         self._session: contextlib.ExitStack | None = None
+        self.proprio_keys = PROPRIO_SOURCES[policy.config.proprio]  # as its training features had it
 
     def __enter__(self) -> PolicyActor:
         with contextlib.ExitStack() as stack:
@@ -454,7 +455,7 @@ class PolicyActor:
         histories = [self.histories[s] for s in slots]
         for history, o in zip(histories, obs):
             f = o["features"]
-            proprio = np.concatenate([o["joint_states"], o["gripper_states"]]).astype(np.float32)
+            proprio = np.concatenate([o[key] for key in self.proprio_keys]).astype(np.float32)
             history.push(proprio, f[0], f[1])
         actions = self.policy.act_batch(histories, self.task, greedy=self.greedy).numpy()
         if self.binary_gripper:  # demos command the gripper fully open or closed; averaging blurs it

@@ -123,7 +123,7 @@ class RunConfig:
         try:
             return cls(
                 profile=data["profile"], seed=data["seed"],
-                policy=PolicyConfig(**fill_absent(PolicyConfig, data["policy"])),
+                policy=PolicyConfig.stored(data["policy"]),
                 train=TrainConfig(**data["train"]), eval=EvalConfig(**fill_absent(EvalConfig, data["eval"])),
             )
         except (KeyError, TypeError) as err:

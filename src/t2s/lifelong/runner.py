@@ -468,7 +468,7 @@ def request_differences(req: RunRequest, results: RunResults) -> list[str]:
 
 def _task_features(suite: str, task_ids: list[int], data: Path, config: RunConfig) -> dict[int, TaskFeatures]:
     features = {k: find_task_features(data, suite, t, config.policy.visual, config.train.feature_views)
-                for k, t in enumerate(task_ids)}
+                .with_proprio(config.policy.proprio) for k, t in enumerate(task_ids)}
     profiles = {f.render_profile for f in features.values()}
     if len(profiles) > 1:
         raise T2SError(f"the demos of these tasks were rendered with different profiles {sorted(profiles)}; "

@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 import t2s.models.pattention as pools
 from t2s import T2SError
-from t2s.data.features import VisualForm
+from t2s.data.features import PROPRIO_SOURCES, ProprioKind, VisualForm
 from t2s.dataclass_checks import INIT_ONLY, absent, check_choices, fill_absent, stored_differences
 from t2s.files import atomic_path
 from t2s.models.heads import GMMHead, Head, MSEHead
@@ -56,6 +56,7 @@ from t2s.models.transformer import LayerFactory, TemporalTransformer, linear_fac
 from t2s.seeding import stream_seed
 
 HeadKind = Literal["gmm", "mse"]
+PROPRIO_WIDTHS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
 CHECKPOINT_FORMAT = "t2s-policy/1"
 
 
@@ -87,10 +88,13 @@ class PolicyConfig:
     episodes on libero_goal 8 where 0.05 gave 95 % (MSE: 90 %; benchmarks/results/gmm_head.md).
     ``seed`` fixes the initial values: the twin's from torch's generator seeded with it, each
     T2S layer's from its own stream of it (``pattention_factory``).
+    ``proprio``: the low-dimensional inputs (``PROPRIO_SOURCES``): LIBERO's joints and gripper,
+    or those and the end effector's position, which the joints give only through the arm's
+    kinematics — a lever for the multi-stage tasks, whose failures hover between two handles.
     """
 
     language_dim: int = 384
-    proprio_dim: int = 9
+    proprio: ProprioKind = field(default="joints", metadata=absent("joints"))
     visual_dim: int = 1280
     visual: VisualForm = "pooled"
     map_tokens: int = 16
@@ -128,6 +132,23 @@ class PolicyConfig:
                 f"PolicyConfig: dropout must lie in [0, 1), ensemble_decay be finite, min_std and key_std > 0, "
                 f"got {self.dropout}, {self.ensemble_decay}, {self.min_std} and {self.key_std}"
             )
+
+    @property
+    def proprio_dim(self) -> int:
+        """Width of one step's proprioception (``proprio``'s sources: ``PROPRIO_SOURCES``)."""
+        return sum(PROPRIO_WIDTHS[key] for key in PROPRIO_SOURCES[self.proprio])
+
+    @classmethod
+    def stored(cls, data: Mapping[str, Any]) -> PolicyConfig:
+        """A config as a run or checkpoint stored it: fields it predates filled in (``absent``),
+        and ``proprio_dim``, a field before ``proprio`` set it, checked and dropped."""
+        data = fill_absent(cls, data)
+        width = data.pop("proprio_dim", None)
+        config = cls(**data)
+        if width is not None and width != config.proprio_dim:
+            raise T2SError(f"the stored policy config has proprio_dim={width}, which proprio={config.proprio!r} "
+                           f"does not give ({config.proprio_dim})")
+        return config
 
     @classmethod
     def profile(cls, name: str, **overrides: Any) -> PolicyConfig:
@@ -420,9 +441,9 @@ class Policy(nn.Module):
             raise T2SError(f"{path} holds a {extra['kind']}, not a {cls.__name__}; load it with {extra['kind']}.load")
         names = {f.name for f in fields(PolicyConfig)}
         stored = fill_absent(PolicyConfig, extra["config"])
-        if set(stored) != names:
+        if set(stored) - {"proprio_dim"} != names:
             raise T2SError(f"{path} was saved by another version of t2s (policy config fields differ)")
-        policy = kind(PolicyConfig(**stored), num_tasks=extra["num_tasks"])
+        policy = kind(PolicyConfig.stored(stored), num_tasks=extra["num_tasks"])
         policy.load_state_dict(state)
         return cast(Self, policy)  # a subclass of cls: checked above
 

@@ -151,7 +151,7 @@ def _capacity_md(policy: dict) -> list[str]:
     from t2s.models.policy import PolicyConfig
 
     try:
-        rows = capacity(PolicyConfig(**policy))
+        rows = capacity(PolicyConfig.stored(policy))
     except (TypeError, T2SError):  # a config of another t2s version
         return []
     lines = ["| map | d_in → d_out | T2S tokens j | T2S active params | T2S rank ≤ | twin | twin params | twin rank |",
