@@ -22,10 +22,17 @@ def metrics(
 ) -> None:
     """Forward transfer, negative backward transfer and area under the success curve; for a run,
     each with its 95 % episode-noise interval (its evaluations' episodes resampled)."""
-    from t2s.lifelong.results import metrics_of
+    from t2s import T2SError
+    from t2s.lifelong.bootstrap import resample
+    from t2s.lifelong.results import RunResults, metrics_of
+    from t2s.report.summary import interval_record, row_intervals
 
-    result = metrics_of(path, diag)
-    bounds = _episode_intervals(path, diag)
+    try:
+        run: RunResults | None = RunResults.load(path)
+    except T2SError:  # a plain success matrix, which has no episodes to resample (or no file: metrics_of says)
+        run = None
+    result = run.metrics(diag) if run else metrics_of(path, diag)
+    bounds = interval_record(row_intervals(resample(run), diag)) if run else None
     if as_json:
         print(json.dumps({**result.to_dict(), "episode_interval": bounds}, indent=2))
         return
@@ -39,22 +46,6 @@ def metrics(
     if bounds:
         table.add_row("95 % episode interval", *(_range(bounds[key]) for key in ("fwt", "nbt", "auc")))
     print_table(table)
-
-
-def _episode_intervals(path: Path, diag: str) -> dict[str, list[float] | None] | None:
-    """{fwt, nbt, auc: [low, high]} over the run's episode resamples; None for a plain matrix,
-    which has no episodes to resample."""
-    from t2s import T2SError
-    from t2s.lifelong.bootstrap import resample
-    from t2s.lifelong.results import RunResults
-    from t2s.report.summary import row_intervals
-
-    try:
-        run = RunResults.load(path)
-    except T2SError:  # metrics_of read it: a plain success matrix
-        return None
-    bounds = row_intervals(resample(run), diag)
-    return {key: None if b is None else list(b) for key, b in zip(("fwt", "nbt", "auc"), bounds)}
 
 
 def _range(bounds: list[float] | None) -> str:

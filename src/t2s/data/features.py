@@ -45,7 +45,7 @@ import numpy as np
 import t2s
 from t2s import T2SError
 from t2s.data.augment import ViewAugmentation
-from t2s.data.hdf5 import DemoFile, FileMeta, find_demo_files
+from t2s.data.hdf5 import STEP_SHAPES, DemoFile, FileMeta, find_demo_files
 from t2s.files import atomic_path, directory_lock, file_sha256, write_text
 
 if TYPE_CHECKING:
@@ -60,6 +60,12 @@ PROPRIO_KEYS = ("joint_states", "gripper_states")
 #: joints and gripper, or those and the end effector's position.
 PROPRIO_SOURCES: dict[str, tuple[str, ...]] = {"joints": PROPRIO_KEYS, "joints+ee_pos": (*PROPRIO_KEYS, "ee_pos")}
 ProprioKind = Literal["joints", "joints+ee_pos"]
+
+
+def proprio_width(kind: ProprioKind) -> int:
+    """Values per step of ``kind``'s proprioception (its sources' widths in a demo file)."""
+    return sum(STEP_SHAPES[f"obs/{key}"][0] or 0 for key in PROPRIO_SOURCES[kind])
+
 CACHE_DIR_NAME = "features"
 PARTIAL_SUFFIX = ".partial"
 

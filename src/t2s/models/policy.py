@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 import t2s.models.pattention as pools
 from t2s import T2SError
-from t2s.data.features import PROPRIO_SOURCES, ProprioKind, VisualForm
+from t2s.data.features import ProprioKind, VisualForm, proprio_width
 from t2s.dataclass_checks import INIT_ONLY, absent, check_choices, fill_absent, stored_differences
 from t2s.files import atomic_path
 from t2s.models.heads import GMMHead, Head, MSEHead
@@ -56,7 +56,6 @@ from t2s.models.transformer import LayerFactory, TemporalTransformer, linear_fac
 from t2s.seeding import stream_seed
 
 HeadKind = Literal["gmm", "mse"]
-PROPRIO_WIDTHS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
 CHECKPOINT_FORMAT = "t2s-policy/1"
 
 
@@ -136,7 +135,7 @@ class PolicyConfig:
     @property
     def proprio_dim(self) -> int:
         """Width of one step's proprioception (``proprio``'s sources: ``PROPRIO_SOURCES``)."""
-        return sum(PROPRIO_WIDTHS[key] for key in PROPRIO_SOURCES[self.proprio])
+        return proprio_width(self.proprio)
 
     @classmethod
     def stored(cls, data: Mapping[str, Any]) -> PolicyConfig:

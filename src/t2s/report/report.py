@@ -263,7 +263,7 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     _store_runs(run_dirs, names, out)
     path = out / "report.md"
     write_text(path, "\n".join(parts) + "\n")
-    records = [{**run_record(d, r, draws.get(name)), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
+    records = [{**run_record(d, r, intervals.get(name)), "stored": f"{RUNS_DIR}/{name}/{RESULTS_FILE}"}
                for name, d, r in zip(names, run_dirs, runs)]
     write_text(out / "report.json", json.dumps({"runs": records, "diags": DIAG_MEANINGS,
                                                         "paper_table_i": TABLE_I}, indent=1) + "\n")

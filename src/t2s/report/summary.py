@@ -87,11 +87,9 @@ def row_intervals(draws: list[RunResults], diag: str) -> list[tuple[float, float
     return [None if np.isnan(column).all() else interval(column) for column in values.T]
 
 
-def episode_intervals(draws: list[RunResults]) -> dict[str, dict[str, list[float] | None]]:
-    """{diag: {fwt, nbt, auc: [low, high] or None}} over a run's resamples: report.json's record."""
-    return {diag: {key: None if bounds is None else list(bounds)
-                   for key, bounds in zip(("fwt", "nbt", "auc"), row_intervals(draws, diag))}
-            for diag in DIAGS}
+def interval_record(bounds: list[tuple[float, float] | None]) -> dict[str, list[float] | None]:
+    """``row_intervals`` as JSON: {fwt, nbt, auc: [low, high] or None}."""
+    return {key: None if b is None else list(b) for key, b in zip(("fwt", "nbt", "auc"), bounds)}
 
 
 def trainable_tokens(run: RunResults) -> dict[str, Any] | None:
@@ -121,9 +119,10 @@ def trainable_tokens(run: RunResults) -> dict[str, Any] | None:
     return {"per_task": per_task, "mean": mean, "paper_mean": PAPER_TRAINABLE_TOKENS}
 
 
-def run_record(run_dir: Path, run: RunResults, draws: list[RunResults] | None = None) -> dict[str, Any]:
-    """The report.json entry of one finished run; with its resamples (``draws``), the
-    episode-noise interval of every metric."""
+def run_record(run_dir: Path, run: RunResults,
+               intervals: dict[str, list[tuple[float, float] | None]] | None = None) -> dict[str, Any]:
+    """The report.json entry of one finished run; with ``intervals`` (per diag, ``row_intervals``),
+    the episode-noise interval of every metric."""
     config = run.config
     record = {
         "run": str(run_dir), "suite": run.suite, "algorithm": run.algo, "algo_options": run.algo_options,
@@ -135,8 +134,8 @@ def run_record(run_dir: Path, run: RunResults, draws: list[RunResults] | None = 
         "mean_final_success": run.final_success(),
         "time": run.time_ledger(),
     }
-    if draws:
-        record["episode_intervals"] = episode_intervals(draws)
+    if intervals:
+        record["episode_intervals"] = {diag: interval_record(bounds) for diag, bounds in intervals.items()}
     tokens = trainable_tokens(run)
     if tokens is not None:
         record["trainable_tokens"] = tokens
