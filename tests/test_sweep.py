@@ -256,15 +256,55 @@ def test_hours_left_costs_each_unfinished_cell_as_its_finished_kin_less_what_it_
 
     statuses = [CellStatus(cell("t2s", 0), "done", hours=1.0), CellStatus(cell("t2s", 1), "done", hours=3.0),
                 CellStatus(cell("t2s", 2), "done", hours=2.5),  # median 2.5
-                CellStatus(cell("t2s", 3), "partial", hours=0.5),  # 2.0 left
+                CellStatus(cell("t2s", 3), "partial", hours=0.5, projected=9.0),  # 2.0 left: kin before itself
                 CellStatus(cell("t2s", 4), "pending"),  # 2.5
                 CellStatus(cell("t2s", 5), "partial", hours=4.0),  # already past its kin: 0, not negative
                 CellStatus(cell("t2s", 6), "mismatched", hours=9.0),  # never run as the cell
                 CellStatus(cell("t2s", 0, "libero_object"), "pending"),  # another suite: no finished kin
-                CellStatus(cell("sequential", 0), "failed", hours=0.2)]  # no finished kin
-    assert hours_left(statuses) == (pytest.approx(4.5), 2)
+                CellStatus(cell("sequential", 0), "failed", hours=0.2),  # no finished kin, nothing evaluated
+                CellStatus(cell("ewc", 0), "running", hours=2.0, projected=8.5)]  # no kin: its own projection
+    assert hours_left(statuses) == [0.0, 0.0, 0.0, pytest.approx(2.0), pytest.approx(2.5), 0.0, 0.0, None, None,
+                                    pytest.approx(6.5)]
     print_status(statuses)
-    assert "about 4.5 cell-hours left for the 3 unfinished cells" in capsys.readouterr().out.replace("\n", " ")
+    text = " ".join(capsys.readouterr().out.split())  # rich wraps lines at the terminal's width
+    assert "about 11.0 cell-hours left for the 4 unfinished cells costed" in text
+    assert "2 more with nothing to go by" in text
+    assert "≈ 6.5" in text
+
+
+def _lifelong_results(tasks: int, finished: int, train_s: list[float], evaluations: list[Evaluation],
+                      stages: list[list[int]] | None = None) -> RunResults:
+    from t2s.lifelong.config import profile
+
+    config = profile("smoke").with_overrides(train={"epochs": 4}, eval={"every": 0})
+    run = RunResults("libero_goal", "sequential", list(range(tasks)), ["x"] * tasks, config.to_dict(), 0, {},
+                     finished_tasks=finished, trained_tasks=len(train_s), stages=stages or [])
+    run.train = [[{"epoch": e, "loss": 0.1, "seconds": s / 4, "samples": 1} for e in range(1, 5)] for s in train_s]
+    run.evaluations = evaluations
+    return run
+
+
+def test_a_cell_projects_its_own_hours_from_its_stored_costs_and_the_protocol():
+    """Three tasks, eval.every=0 (each task evaluated after its last epoch, that evaluation copied
+    into its row): after two finished tasks the projection is exact for a run that keeps costing
+    what it cost so far; earlier tasks costed as rolled out until one has been evaluated."""
+    from t2s.lifelong.sweep import projected_hours
+
+    def own(k: int, s: float) -> list[Evaluation]:
+        return [Evaluation(k, 4, k, 10, 5, seconds=s), Evaluation(k, None, k, 10, 5, seconds=0.0,
+                                                                  reused_from={"after_task": k, "epoch": 4})]
+
+    done_two = [*own(0, 600.0), *own(1, 600.0), Evaluation(1, None, 0, 10, 0, seconds=1200.0)]
+    run = _lifelong_results(3, 2, [1800.0, 1800.0], done_two)
+    # 3 tasks × 1800 s training + 3 × 2 own evaluations averaging 300 s + 3 earlier ones at 1200 s
+    assert projected_hours(run, None) == pytest.approx((3 * 1800 + 6 * 300 + 3 * 1200) / 3600)
+
+    first = _lifelong_results(3, 1, [1800.0], own(0, 600.0))  # no earlier task evaluated yet: as rolled out
+    assert projected_hours(first, None) == pytest.approx((3 * 1800 + 6 * 300 + 3 * 600) / 3600)
+
+    assert projected_hours(_lifelong_results(3, 0, [], []), None) is None  # nothing evaluated
+    joint = _lifelong_results(3, 2, [1800.0], done_two, stages=[[0, 1], [2]])
+    assert projected_hours(joint, None) is None  # a stage of several tasks: not this protocol
 
 
 def test_choose_takes_the_highest_auc_off_the_reported_states_a_tie_going_to_the_nearest_value(cli, tmp_path: Path):

@@ -140,25 +140,30 @@ def choose(
 def print_status(statuses) -> None:
     from t2s.lifelong.sweep import hours_left
 
+    left = hours_left(statuses)
     table = Table(title="sweep cells")
     table.add_column("cell", no_wrap=True)
-    for column in ("state", "tasks done", "unfinished task", "evaluations", "hours", "reason"):
+    for column in ("state", "tasks done", "unfinished task", "evaluations", "hours", "hours left", "reason"):
         table.add_column(column)
-    for s in statuses:
+    for s, cell_left in zip(statuses, left):
+        unfinished = s.state not in ("done", "mismatched")
         table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", s.now,
-                      str(s.evaluations), f"{s.hours:.1f}" if s.tasks else "", s.reason)
+                      str(s.evaluations), f"{s.hours:.1f}" if s.tasks else "",
+                      f"≈ {cell_left:.1f}" if unfinished and cell_left is not None else "", s.reason)
     print_table(table)
     counts = {state: sum(s.state == state for s in statuses)
               for state in ("done", "running", "failed", "mismatched", "partial", "pending")}
     hours = sum(s.hours for s in statuses)
     console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n)
                   + f"; {hours:.1f} cell-hours stored so far (training and rolled-out evaluations)")
-    unfinished = sum(s.state not in ("done", "mismatched") for s in statuses)
-    left, uncosted = hours_left(statuses)
-    if unfinished > uncosted:
-        console.print(f"about {left:.1f} cell-hours left for the {unfinished - uncosted} unfinished cells whose suite "
-                      "and algorithm have a finished cell here (each costed as their median, less what it has stored)"
-                      + (f"; {uncosted} more with no finished cell to go by" if uncosted else ""))
-    elif unfinished:
-        console.print(f"{unfinished} unfinished cell(s), and no finished cell of the same suite and algorithm here "
-                      "to say how long they will take")
+    unfinished_left = [h for s, h in zip(statuses, left) if s.state not in ("done", "mismatched")]
+    costed = [h for h in unfinished_left if h is not None]
+    if costed:
+        console.print(f"about {sum(costed):.1f} cell-hours left for the {len(costed)} unfinished cells costed (each as "
+                      "its suite and algorithm's finished cells here, their median, else as its own stored costs "
+                      "project it; less what it has stored)"
+                      + (f"; {len(unfinished_left) - len(costed)} more with nothing to go by"
+                         if len(costed) < len(unfinished_left) else ""))
+    elif unfinished_left:
+        console.print(f"{len(unfinished_left)} unfinished cell(s), with no finished cell of the same suite and "
+                      "algorithm here and nothing evaluated yet to say how long they will take")

@@ -47,7 +47,7 @@ from t2s.files import LOCK_FILE, write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.results import RESULTS_FILE, RunResults
-from t2s.lifelong.runner import RunRequest, request_differences, saved_progress
+from t2s.lifelong.runner import RunRequest, eval_epochs, request_differences, saved_progress
 from t2s.lifelong.trainer import TrainProgress
 
 SPEC_FILE, LOG_FILE, FAILED_FILE = "sweep.json", "log.txt", "failed.json"
@@ -213,6 +213,7 @@ class CellStatus:
     tasks: int = 0
     evaluations: int = 0
     hours: float = 0.0  # training (its saved epochs too) and rolled-out evaluation stored so far
+    projected: float | None = None  # the whole cell's hours as its own stored costs project them
     reason: str = ""
     now: str = ""  # the unfinished task's stage: trained with its row left to evaluate, or its saved epoch
 
@@ -240,6 +241,7 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
             saved = saved_progress(run_dir, len(results.task_ids))
             status.now = _unfinished_task(results, saved)
             status.hours += sum(e.seconds for e in saved[1].epochs) / 3600 if saved else 0.0
+            status.projected = projected_hours(results, saved)
     if status.state != "done" and is_running(run_dir):
         status.state = "running"
     elif status.state != "done" and (run_dir / FAILED_FILE).exists():
@@ -247,27 +249,63 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
     return status
 
 
-def hours_left(statuses: list[CellStatus]) -> tuple[float, int]:
-    """Cell-hours the unfinished cells still need, and how many of them could not be costed.
+def projected_hours(results: RunResults, saved: tuple[int, TrainProgress] | None) -> float | None:
+    """The whole run's hours (training and rolled-out evaluation) as its own stored costs
+    project them, for a cell with no finished kin to go by.
 
-    Each unfinished cell (pending, partial, running or failed: a rerun continues them all)
-    costs what the sweep's finished cells of its suite and algorithm cost (their median), less
-    what it has stored already; a cell with no finished kin in the sweep is not guessed at.
-    A mismatched cell is never run as the cell, so it costs nothing.
+    Every task trains as long as the trained ones did on average (its saved epochs' median ×
+    the epochs while none has: a PackNet task's retraining shows only once one is trained),
+    and evaluates as the protocol says: the task itself as often as each finished task was,
+    and every earlier task once after it; each evaluation costs what one of its kind (the
+    task itself, or an earlier task) has cost so far on average, a copy counting as nothing.
+    Until an earlier task has been evaluated, those are costed as rolled out: an upper bound
+    for methods that copy them (T2S, PackNet). A method that forgets fails ever more episodes
+    at the step cap, so its later evaluations cost more than its early ones: a lower bound
+    then. None for runs with stages of several tasks (Multitask, LOTUS's protocol) or nothing
+    evaluated yet.
+    """
+    m, done, config = len(results.task_ids), results.evaluations, RunConfig.from_dict(results.config)
+    own = [e for e in done if e.task == e.after_task]  # the task just trained: during and after
+    earlier = [e for e in done if e.task < e.after_task]
+    if any(len(g) > 1 for g in results.stage_groups()) or not own:
+        return None
+    trained = [sum(epoch["seconds"] for epoch in task) for task in results.train]
+    if trained:
+        training_s = statistics.mean(trained)
+    elif saved is not None:
+        training_s = statistics.median(e.seconds for e in saved[1].epochs) * config.train.epochs
+    else:
+        return None
+    finished = results.finished_tasks
+    own_per_task = (sum(e.after_task < finished for e in own) / finished if finished
+                    else len(eval_epochs(config)) + 1)
+    # a copy's source is an earlier evaluation of the same task, so the first of `own` is rolled out
+    earlier_s = statistics.mean(e.seconds for e in earlier or [e for e in own if e.reused_from is None])
+    total_s = (m * training_s + m * own_per_task * statistics.mean(e.seconds for e in own)
+               + m * (m - 1) / 2 * earlier_s)
+    return total_s / 3600
+
+
+def hours_left(statuses: list[CellStatus]) -> list[float | None]:
+    """Cell-hours each cell still needs (None: not costed; 0 for a finished or mismatched one).
+
+    An unfinished cell (pending, partial, running or failed: a rerun continues them all)
+    costs what the sweep's finished cells of its suite and algorithm cost (their median),
+    else what its own stored costs project (``projected_hours``), less what it has stored
+    already. A cell with neither is not guessed at. A mismatched cell is never run as the
+    cell, so it costs nothing.
     """
     finished: dict[tuple[str, str], list[float]] = defaultdict(list)
     for s in statuses:
         if s.state == "done":
             finished[(s.cell.suite, s.cell.algo)].append(s.hours)
-    left, uncosted = 0.0, 0
+    left: list[float | None] = []
     for s in statuses:
-        if s.state in ("done", "mismatched"):
-            continue
-        if kin := finished.get((s.cell.suite, s.cell.algo)):
-            left += max(statistics.median(kin) - s.hours, 0.0)
-        else:
-            uncosted += 1
-    return left, uncosted
+        kin = finished.get((s.cell.suite, s.cell.algo))
+        total = statistics.median(kin) if kin else s.projected
+        left.append(0.0 if s.state in ("done", "mismatched") else
+                    None if total is None else max(total - s.hours, 0.0))
+    return left
 
 
 def _unfinished_task(results: RunResults, saved: tuple[int, TrainProgress] | None) -> str:
