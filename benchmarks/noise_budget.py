@@ -10,7 +10,7 @@ sqrt((σ²_seed + σ²_episode / E) / (tasks · S)), tasks taken as independent.
 Estimators (unbiased, per algorithm): an episode's Bernoulli variance p(1−p)·n/(n−1), averaged
 over every (task, seed); the seeds' variance on a task, the sample variance of its seeds' rates
 less their mean episode variance p(1−p)/(n−1), averaged over tasks (clipped at 0 overall).
-With two seeds a task it is a rough number: say so beside it.
+With two seeds a task it is a rough number, and the table says so.
 
 Run:  .venv/bin/python benchmarks/noise_budget.py reports/libero_goal_single_task [--out FILE]
 """
