@@ -84,12 +84,12 @@ def main() -> None:
     parser.add_argument("paths", nargs="+", type=Path, help="run or report directories")
     parser.add_argument("--out", type=Path, default=RESULTS / "noise_budget.md")
     args = parser.parse_args()
-    rates = final_rates(args.paths)
-    if not any(len(cells) > 1 for tasks in rates.values() for cells in tasks.values()):
+    rates = {key: tasks for key, tasks in final_rates(args.paths).items()
+             if any(len(cells) > 1 for cells in tasks.values())}
+    if not rates:
         raise SystemExit("no task trained with two or more seeds among these runs: nothing to split")
     command = "python benchmarks/noise_budget.py " + " ".join(str(p) for p in args.paths)
-    text = budget_md({key: tasks for key, tasks in rates.items()
-                      if any(len(cells) > 1 for cells in tasks.values())}, command)
+    text = budget_md(rates, command)
     args.out.write_text(text, encoding="utf-8")
     print(text)
 

@@ -146,17 +146,16 @@ def print_status(statuses) -> None:
     for column in ("state", "tasks done", "unfinished task", "evaluations", "hours", "hours left", "reason"):
         table.add_column(column)
     for s, cell_left in zip(statuses, left):
-        unfinished = s.state not in ("done", "mismatched")
         table.add_row(s.cell.name, s.state, f"{s.finished_tasks}/{s.tasks}" if s.tasks else "", s.now,
                       str(s.evaluations), f"{s.hours:.1f}" if s.tasks else "",
-                      f"≈ {cell_left:.1f}" if unfinished and cell_left is not None else "", s.reason)
+                      f"≈ {cell_left:.1f}" if s.unfinished and cell_left is not None else "", s.reason)
     print_table(table)
     counts = {state: sum(s.state == state for s in statuses)
               for state in ("done", "running", "failed", "mismatched", "partial", "pending")}
     hours = sum(s.hours for s in statuses)
     console.print(", ".join(f"{n} {state}" for state, n in counts.items() if n)
                   + f"; {hours:.1f} cell-hours stored so far (training and rolled-out evaluations)")
-    unfinished_left = [h for s, h in zip(statuses, left) if s.state not in ("done", "mismatched")]
+    unfinished_left = [h for s, h in zip(statuses, left) if s.unfinished]
     costed = [h for h in unfinished_left if h is not None]
     if costed:
         console.print(f"about {sum(costed):.1f} cell-hours left for the {len(costed)} unfinished cells costed (each as "

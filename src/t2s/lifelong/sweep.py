@@ -217,6 +217,12 @@ class CellStatus:
     reason: str = ""
     now: str = ""  # the unfinished task's stage: trained with its row left to evaluate, or its saved epoch
 
+    @property
+    def unfinished(self) -> bool:
+        """Left for a rerun to continue (pending, partial, running or failed); a mismatched
+        cell is never run as the cell."""
+        return self.state not in ("done", "mismatched")
+
 
 def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
     """Where the cell stands. A run in its directory started with other settings than the
@@ -303,8 +309,7 @@ def hours_left(statuses: list[CellStatus]) -> list[float | None]:
     for s in statuses:
         kin = finished.get((s.cell.suite, s.cell.algo))
         total = statistics.median(kin) if kin else s.projected
-        left.append(0.0 if s.state in ("done", "mismatched") else
-                    None if total is None else max(total - s.hours, 0.0))
+        left.append(0.0 if not s.unfinished else None if total is None else max(total - s.hours, 0.0))
     return left
 
 
