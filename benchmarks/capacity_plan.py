@@ -12,7 +12,9 @@ cells independent: ``t2s sweep --ray``).
 Each algorithm's cell costs what its measured run cost (the median cell when several runs of
 it are given); an algorithm without a measured run costs what its nearest measured kin cost
 (``KIN``: the same training loop and the same evaluations rolled out) and the table says so.
-Only finished lifelong runs count. Writes benchmarks/results/capacity_plan.md.
+Only finished lifelong runs count. Writes benchmarks/results/capacity_plan.md; what that file
+holds from the line ``NOTES_MARKER`` on is written by hand (measurements from runs that are gone)
+and is kept.
 
 Run:  .venv/bin/python benchmarks/capacity_plan.py RUN_OR_REPORT_DIR [...] [--nodes 1,4,16]
 """
@@ -37,6 +39,8 @@ ABLATION_T2S_CELLS = 5 * SEEDS  # μ 0.1, μ 0.5, task-id guidance, naive tokens
 #: SEQUENTIAL does (plus one Fisher pass a task); M2Distill and LOTUS replay as ER does (plus a
 #: teacher's forward, or a skill library). Everything else falls back on SEQUENTIAL, which rolls
 #: out every evaluation: an upper bound for the methods that copy some (T2S, PackNet).
+#: The line after which capacity_plan.md is hand-written and kept across reruns.
+NOTES_MARKER = "<!-- notes below are written by hand; capacity_plan.py keeps them -->"
 KIN = {"ewc": ("sequential",), "m2distill": ("er", "sequential"), "lotus": ("er", "sequential"),
        "packnet": ("sequential",), "multitask": ("sequential",), "er": ("sequential",), "t2s": ("sequential",),
        "sequential": ()}
@@ -131,9 +135,20 @@ def main() -> None:
         "rolled out. T2S's earlier tasks' tokens are frozen, so their later evaluations repeat the first one "
         "exactly and are copied (`eval.reuse_identical`).",
     ]
+    out = RESULTS / "capacity_plan.md"
+    text = "\n".join(lines) + "\n" + kept_notes(out)
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "capacity_plan.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    tmp = out.with_suffix(".md.tmp")
+    tmp.write_text(text)
+    tmp.replace(out)
+    print(text)
+
+
+def kept_notes(path: Path) -> str:
+    """The hand-written tail of an earlier plan (from ``NOTES_MARKER`` on), or nothing."""
+    text = path.read_text() if path.exists() else ""
+    start = text.find(NOTES_MARKER)
+    return "" if start < 0 else "\n" + text[start:]
 
 
 if __name__ == "__main__":
