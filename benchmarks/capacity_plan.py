@@ -35,12 +35,12 @@ RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = ("sequential", "ewc", "er", "packnet", "multitask", "m2distill", "lotus", "t2s")
 SUITES, SEEDS = 3, 3
 ABLATION_T2S_CELLS = 5 * SEEDS  # μ 0.1, μ 0.5, task-id guidance, naive tokens, a shuffled order
+#: The line after which capacity_plan.md is hand-written and kept across reruns.
+NOTES_MARKER = "<!-- notes below are written by hand; capacity_plan.py keeps them -->"
 #: Whose cost an unmeasured method is projected from, nearest first: EWC trains and evaluates as
 #: SEQUENTIAL does (plus one Fisher pass a task); M2Distill and LOTUS replay as ER does (plus a
 #: teacher's forward, or a skill library). Everything else falls back on SEQUENTIAL, which rolls
 #: out every evaluation: an upper bound for the methods that copy some (T2S, PackNet).
-#: The line after which capacity_plan.md is hand-written and kept across reruns.
-NOTES_MARKER = "<!-- notes below are written by hand; capacity_plan.py keeps them -->"
 KIN = {"ewc": ("sequential",), "m2distill": ("er", "sequential"), "lotus": ("er", "sequential"),
        "packnet": ("sequential",), "multitask": ("sequential",), "er": ("sequential",), "t2s": ("sequential",),
        "sequential": ()}
