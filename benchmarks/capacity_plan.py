@@ -27,6 +27,7 @@ import platform
 import statistics
 from pathlib import Path
 
+from t2s.files import write_text
 from t2s.lifelong.results import RunResults
 from t2s.report.report import stored_runs
 from t2s.report.single_task import is_single_task
@@ -138,9 +139,7 @@ def main() -> None:
     out = RESULTS / "capacity_plan.md"
     text = "\n".join(lines) + "\n" + kept_notes(out)
     RESULTS.mkdir(exist_ok=True)
-    tmp = out.with_suffix(".md.tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_text(out, text)
     print(text)
 
 
