@@ -83,7 +83,10 @@ def test_cli_reads_runs_and_plain_matrices(cli, tmp_path: Path):
     table = cli("metrics", str(plain))
     assert "25.0" in table.stdout and "80.0" in table.stdout  # percentages
     _run().save(tmp_path)
-    assert json.loads(cli("metrics", str(tmp_path), "--diag", "epoch1", "--json").stdout)["fwt"] == pytest.approx(0.3)
+    of_run = json.loads(cli("metrics", str(tmp_path), "--diag", "epoch1", "--json").stdout)
+    assert of_run["fwt"] == pytest.approx(0.3)
+    assert of_run["time"]["rolled_out"] == 7 and of_run["time"]["copied"] == 0 and data["time"] is None
+    assert "7 evaluations rolled out" in cli("metrics", str(tmp_path)).stdout
     wrong = cli("metrics", str(plain), "--diag", "epoch1")
     assert wrong.returncode == 2 and "results.json" in wrong.stderr and "Traceback" not in wrong.stderr
 

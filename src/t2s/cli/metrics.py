@@ -21,7 +21,8 @@ def metrics(
     as_json: bool = typer.Option(False, "--json", help="Print JSON (rates as fractions)."),
 ) -> None:
     """Forward transfer, negative backward transfer and area under the success curve; for a run,
-    each with its 95 % episode-noise interval (its evaluations' episodes resampled)."""
+    each with its 95 % episode-noise interval (its evaluations' episodes resampled), and its time
+    ledger (training, rolled-out and copied evaluations)."""
     from t2s import T2SError
     from t2s.lifelong.bootstrap import resample
     from t2s.lifelong.results import RunResults, metrics_of
@@ -34,7 +35,8 @@ def metrics(
     result = run.metrics(diag) if run else metrics_of(path, diag)
     bounds = interval_record(row_intervals(resample(run), diag)) if run else None
     if as_json:
-        print(json.dumps({**result.to_dict(), "episode_interval": bounds}, indent=2))
+        time = run.time_ledger() if run else None
+        print(json.dumps({**result.to_dict(), "episode_interval": bounds, "time": time}, indent=2))
         return
     table = Table(title=f"{path} (diagonal: {result.diag}; success %)")
     for column in ("task", "FWT", "NBT", "AUC"):
@@ -46,6 +48,8 @@ def metrics(
     if bounds:
         table.add_row("95 % episode interval", *(_range(bounds[key]) for key in ("fwt", "nbt", "auc")))
     print_table(table)
+    if run:
+        print(run.cost_note())  # what the run cost: what a reader planning more runs asks next
 
 
 def _range(bounds: list[float] | None) -> str:
