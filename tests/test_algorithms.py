@@ -238,6 +238,22 @@ def test_an_option_that_sets_a_config_field_is_in_the_stored_config(data: Path, 
         LifelongRun.start_or_continue(replace(request, algo_options={"mu": 0.9}))
 
 
+def test_a_run_records_every_option_and_a_later_default_cannot_move_it(data: Path, tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch):
+    """The options a run ran with, defaults filled in, are in its results: a t2s whose default
+    changed since still resumes the run as it began, and a sweep asking for it again is told."""
+    from t2s import T2SError
+
+    request = replace(_request(data, tmp_path / "run", "t2s"), task_ids=[SMALL_TASK])
+    LifelongRun.start(request, evaluator=HashEvaluator()).results.save(tmp_path / "run")  # nothing trained yet
+    stored = RunResults.load(tmp_path / "run")
+    assert stored.algo_options == {} and stored.algo_settings == {"mu": None, "guidance": None, "naive_tokens": False}
+    monkeypatch.setitem(algorithm_class("t2s").option_defaults, "naive_tokens", True)
+    assert LifelongRun.open(tmp_path / "run").algo.options["naive_tokens"] is False
+    with pytest.raises(T2SError, match=r"algo settings .*'naive_tokens': True.* → .*'naive_tokens': False"):
+        LifelongRun.start_or_continue(request)
+
+
 # -- the baselines as LIBERO's (libero/lifelong/algos/er.py, ewc.py, packnet.py) ----------
 
 

@@ -62,7 +62,11 @@ class RunResults:
     data_spec: dict[str, Any] = field(default_factory=dict)
     #: per task: its feature cache (path, key) and the demo file's sha256 it was built from
     features: list[dict[str, str | None]] = field(default_factory=list)  # source_content_sha256: None before
-    algo_options: dict[str, Any] = field(default_factory=dict)
+    algo_options: dict[str, Any] = field(default_factory=dict)  # as asked for: what labels the run
+    #: every option the algorithm ran with, its defaults filled in ({} in runs from before it was
+    #: recorded): what the run means stays fixed when a later t2s changes a default, and a resume
+    #: goes on with these
+    algo_settings: dict[str, Any] = field(default_factory=dict)
     finished_tasks: int = 0  # tasks whose row of the success matrix is complete
     trained_tasks: int = 0  # tasks trained and checkpointed (finished_tasks, or one more mid-row)
     train: list[list[dict[str, Any]]] = field(default_factory=list)  # per task: epoch stats
@@ -81,6 +85,12 @@ class RunResults:
         """The algorithm as a table names it: with its options, so runs of a sweep stay apart."""
         options = ", ".join(f"{k}={v}" for k, v in sorted(self.algo_options.items()))
         return f"{self.algo} ({options})" if options else self.algo
+
+    @property
+    def options_ran(self) -> dict[str, Any]:
+        """The options to build this run's algorithm with: ``algo_settings``, or in a run from
+        before they were recorded, the ones asked for (today's defaults filling the rest)."""
+        return self.algo_settings or self.algo_options
 
     def identity(self) -> str:
         """What tells this run from any other, however often it is saved again: who it is and

@@ -151,7 +151,7 @@ class LifelongRun:
         self.out, self.results, self.features = Path(out), results, features
         self.events = events or Events()
         self.config = RunConfig.from_dict(results.config)
-        self.algo = algorithm_class(results.algo)(self.config, len(results.task_ids), **results.algo_options)
+        self.algo = algorithm_class(results.algo)(self.config, len(results.task_ids), **results.options_ran)
         self.algo.features = features
         self.plan: list[Stage] = self.algo.plan(len(results.task_ids))
         self.evaluator = evaluator or RolloutEvaluator(results.suite, features, self.config,
@@ -174,7 +174,7 @@ class LifelongRun:
             instructions=[features[k].instruction for k in range(len(req.task_ids))],
             config=algo.config.to_dict(), seed=req.config.seed, provenance=provenance(),
             data=str(Path(req.data).resolve()), data_spec=dataset_spec(req.data),
-            algo_options=dict(req.algo_options),
+            algo_options=dict(req.algo_options), algo_settings=dict(algo.options),
             features=[{"path": str(Path(f.path).resolve()), "key": f.meta["key"],
                        "source_sha256": f.meta["source_sha256"],
                        "source_content_sha256": f.meta.get("source_content_sha256")}  # None: a cache from before
@@ -463,6 +463,8 @@ def request_differences(req: RunRequest, results: RunResults) -> list[str]:
         ("suite", req.suite, results.suite), ("algo", req.algo, results.algo),
         ("tasks", list(req.task_ids), results.task_ids), ("algo options", dict(req.algo_options), results.algo_options),
     ) if mine != theirs]
+    if not changed and results.algo_settings and algo.options != results.algo_settings:  # a default changed since
+        changed.append(f"algo settings (defaults filled in): {algo.options!r} → {results.algo_settings!r}")
     return changed + algo.config.differences(stored, unread=algo.unread)
 
 

@@ -379,7 +379,7 @@ def _flat(config: dict, prefix: str = "") -> dict[str, object]:
 def _unread(run: RunResults, config: RunConfig) -> tuple[str, ...]:
     """The policy settings the run's algorithm never reads (``Algorithm.unread``); none if it cannot be built here."""
     try:
-        return algorithm_class(run.algo)(config, len(run.task_ids), **run.algo_options).unread
+        return algorithm_class(run.algo)(config, len(run.task_ids), **run.options_ran).unread
     except T2SError:  # a user's algorithm not importable here: compare every setting
         return ()
 

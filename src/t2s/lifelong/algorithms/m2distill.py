@@ -22,8 +22,12 @@ latent's dimensions and the batch's steps, so the terms' scale does not grow wit
 The teacher acts in eval mode (no dropout); the student trains as usual.
 
 The paper's text gives the terms but, as far as we could read, not their weights or the KL's
-sample count: ``image``, ``text``, ``extra`` and ``policy`` (each 1.0) and ``kl_samples``
-(4) are options, not paper values. The replay memory is ER's (``n_memories``, ``memory``).
+sample count: ``image``, ``text`` and ``extra`` (each 1.0), ``policy`` (0.1) and
+``kl_samples`` (4) are options, not paper values. ``policy`` is the one tuned: 0.1 won a
+sweep over 0.1, 1 and 10 on libero_goal's first three tasks and init states 20–29, which no
+reported run rolls out (laptop profile, so the MSE head's L2 term; at 1 and 10 the student
+learnt neither new task, 0 %); for the GMM head's KL it is untuned. The replay memory is
+ER's (``n_memories``, ``memory``).
 """
 
 from __future__ import annotations
@@ -48,12 +52,12 @@ LATENTS = {"image": ("agentview", "eye_in_hand"), "text": ("language",), "extra"
 
 @register("m2distill")
 class M2Distill(ExperienceReplay):
-    """Options: the weights ``image``, ``text``, ``extra``, ``policy`` (1.0 each),
+    """Options: the weights ``image``, ``text``, ``extra`` (1.0 each), ``policy`` (0.1),
     ``kl_samples`` (4, the GMM head's Monte-Carlo draws per step), and ER's ``n_memories``
     and ``memory``."""
 
     option_defaults = {**ExperienceReplay.option_defaults,
-                       "image": 1.0, "text": 1.0, "extra": 1.0, "policy": 1.0, "kl_samples": 4}
+                       "image": 1.0, "text": 1.0, "extra": 1.0, "policy": 0.1, "kl_samples": 4}
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
