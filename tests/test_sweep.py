@@ -211,6 +211,26 @@ def test_status_says_how_far_the_unfinished_task_of_a_partial_cell_is(tmp_path: 
     assert cut.hours == pytest.approx(status.hours + 3 / 3600)  # its saved epochs' training counts as stored
 
 
+def test_status_names_a_stage_of_several_tasks_by_all_of_them():
+    """LOTUS's protocol trains tasks 1–6 as one stage: its progress is theirs, not task 6's."""
+    import torch
+
+    from t2s.lifelong.config import profile
+    from t2s.lifelong.sweep import unfinished_task
+    from t2s.lifelong.trainer import EpochStats, TrainProgress
+
+    config = profile("smoke").to_dict()
+    run = RunResults("libero_goal", "lotus", list(range(8)), ["x"] * 8, config, 0, {},
+                     stages=[[0, 1, 2, 3, 4, 5], [6], [7]])
+    progress = TrainProgress([EpochStats(1, 0.1, 1.0, 8)], {}, {}, {}, torch.get_rng_state())
+    epochs = profile("smoke").train.epochs
+    assert unfinished_task(run, (5, progress)) == f"tasks 1–6/8: epoch 1/{epochs} saved"
+    run.trained_tasks = 6
+    assert unfinished_task(run, None) == "tasks 1–6/8: trained, 0/6 of its row evaluated"
+    run.trained_tasks = run.finished_tasks = 6
+    assert unfinished_task(run, (6, progress)) == f"task 7/8: epoch 1/{epochs} saved"
+
+
 def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():
     from t2s.lifelong.config import profile
 

@@ -127,7 +127,11 @@ class RunResults:
         """(label, row of ``matrix``) of each finished stage: a joint stage fills only the row of
         its last task, labelled by the tasks it trained ("3" alone, "1–6" together; 1-based)."""
         groups = [g for g in self.stage_groups() if max(g) < self.finished_tasks]
-        return [(f"{min(g) + 1}–{max(g) + 1}" if len(g) > 1 else str(g[0] + 1), max(g)) for g in groups]
+        return [(stage_label(g), max(g)) for g in groups]
+
+    def stage_of(self, task: int) -> list[int]:
+        """The tasks trained in one stage with ``task`` (a position in the task order)."""
+        return next(g for g in self.stage_groups() if task in g)
 
     def stage_matrix(self) -> list[list[float | None]]:
         """R[i][j]: the mean success on stage j's tasks after finishing stage i — the task
@@ -221,6 +225,11 @@ class RunResults:
             return cls(**data)
         except TypeError as err:
             raise T2SError(f"{path} was written by another version of t2s ({err})") from None
+
+
+def stage_label(group: list[int]) -> str:
+    """A stage by its tasks, 1-based: "3" alone, "1–6" together."""
+    return f"{min(group) + 1}–{max(group) + 1}" if len(group) > 1 else str(group[0] + 1)
 
 
 def eval_states(evaluation: dict) -> range:

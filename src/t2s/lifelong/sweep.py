@@ -46,7 +46,7 @@ from t2s import T2SError
 from t2s.files import LOCK_FILE, write_text
 from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.config import RunConfig
-from t2s.lifelong.results import RESULTS_FILE, RunResults
+from t2s.lifelong.results import RESULTS_FILE, RunResults, stage_label
 from t2s.lifelong.runner import RunRequest, eval_epochs, request_differences, saved_progress
 from t2s.lifelong.trainer import TrainProgress
 
@@ -245,7 +245,7 @@ def cell_status(spec: SweepSpec, out: Path, cell: Cell) -> CellStatus:
             return status
         if status.state == "partial":
             saved = saved_progress(run_dir, len(results.task_ids))
-            status.now = _unfinished_task(results, saved)
+            status.now = unfinished_task(results, saved)
             status.hours += sum(e.seconds for e in saved[1].epochs) / 3600 if saved else 0.0
             status.projected = projected_hours(results, saved)
     if status.state != "done" and is_running(run_dir):
@@ -313,17 +313,24 @@ def hours_left(statuses: list[CellStatus]) -> list[float | None]:
     return left
 
 
-def _unfinished_task(results: RunResults, saved: tuple[int, TrainProgress] | None) -> str:
-    """Where a partial cell's unfinished task stands, as ``t2s run`` counts it: "task k/m" is
-    the k-th of the run's m tasks (a one-task cell of suite task 3 is at task 1/1)."""
+def unfinished_task(results: RunResults, saved: tuple[int, TrainProgress] | None) -> str:
+    """Where a partial cell's unfinished stage stands, as ``t2s run`` counts it: "task k/m" is
+    the k-th of the run's m tasks (a one-task cell of suite task 3 is at task 1/1), "tasks
+    1–6/10" a stage that trains six together (LOTUS's protocol)."""
+    m = len(results.task_ids)
+
+    def tasks(k: int) -> str:
+        group = results.stage_of(k)
+        return f"{'tasks' if len(group) > 1 else 'task'} {stage_label(group)}/{m}"
+
     k = results.trained_tasks
     if k > results.finished_tasks:
         evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
-        return f"task {k}/{len(results.task_ids)}: trained, {len(evaluated)}/{k} of its row evaluated"
+        return f"{tasks(k - 1)}: trained, {len(evaluated)}/{k} of its row evaluated"
     if saved is None:
         return ""
     epochs = RunConfig.from_dict(results.config).train.epochs
-    return f"task {saved[0] + 1}/{len(results.task_ids)}: epoch {saved[1].last_epoch}/{epochs} saved"
+    return f"{tasks(saved[0])}: epoch {saved[1].last_epoch}/{epochs} saved"
 
 
 def run_cell(spec: SweepSpec, cell: Cell, out: Path, env: dict[str, str] | None = None, where: str = "") -> int:
