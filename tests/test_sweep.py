@@ -219,11 +219,11 @@ def test_status_names_a_stage_of_several_tasks_by_all_of_them():
     from t2s.lifelong.sweep import unfinished_task
     from t2s.lifelong.trainer import EpochStats, TrainProgress
 
-    config = profile("smoke").to_dict()
-    run = RunResults("libero_goal", "lotus", list(range(8)), ["x"] * 8, config, 0, {},
+    smoke = profile("smoke")
+    run = RunResults("libero_goal", "lotus", list(range(8)), ["x"] * 8, smoke.to_dict(), 0, {},
                      stages=[[0, 1, 2, 3, 4, 5], [6], [7]])
     progress = TrainProgress([EpochStats(1, 0.1, 1.0, 8)], {}, {}, {}, torch.get_rng_state())
-    epochs = profile("smoke").train.epochs
+    epochs = smoke.train.epochs
     assert unfinished_task(run, (5, progress)) == f"tasks 1–6/8: epoch 1/{epochs} saved"
     run.trained_tasks = 6
     assert unfinished_task(run, None) == "tasks 1–6/8: trained, 0/6 of its row evaluated"
