@@ -287,7 +287,7 @@ def test_hours_left_costs_each_unfinished_cell_as_its_finished_kin_less_what_it_
                                     pytest.approx(6.5)]
     print_status(statuses)
     text = " ".join(capsys.readouterr().out.split())  # rich wraps lines at the terminal's width
-    assert "about 11.0 cell-hours left for the 4 unfinished cells costed" in text
+    assert "about 11.0 cell-hours left for the 4 unfinished cell(s) costed" in text
     assert "2 more with nothing to go by" in text
     assert "≈ 6.5" in text
 
@@ -323,8 +323,15 @@ def test_a_cell_projects_its_own_hours_from_its_stored_costs_and_the_protocol():
     assert projected_hours(first, None) == pytest.approx((3 * 1800 + 6 * 300 + 3 * 600) / 3600)
 
     assert projected_hours(_lifelong_results(3, 0, [], []), None) is None  # nothing evaluated
-    joint = _lifelong_results(3, 2, [1800.0], done_two, stages=[[0, 1], [2]])
-    assert projected_hours(joint, None) is None  # a stage of several tasks: not this protocol
+
+    # LOTUS's protocol in small: tasks 0–1 together (3600 s, each evaluated once after it, 200 s),
+    # then task 2 trained (1800 s, its last epoch rolled out, 300 s, and copied) with task 0 evaluated after it
+    base = [Evaluation(1, None, t, 10, 5, seconds=200.0) for t in (0, 1)]
+    after_2 = [*own(2, 300.0), Evaluation(2, None, 0, 10, 0, seconds=500.0)]
+    staged = _lifelong_results(4, 2, [3600.0, 1800.0], [*base, *after_2], stages=[[0, 1], [2], [3]])
+    # training: both stored, task 3 as task 2; own evaluations: 2 × 1 at 200 s for the base stage, then
+    # 2 per one-task stage (eval.every=0: the last epoch and after it) at 150 s; 2 + 3 earlier ones at 500 s
+    assert projected_hours(staged, None) == pytest.approx((3600 + 2 * 1800 + 400 + 2 * 300 + 5 * 500) / 3600)
 
 
 def test_choose_takes_the_highest_auc_off_the_reported_states_a_tie_going_to_the_nearest_value(cli, tmp_path: Path):
@@ -359,4 +366,8 @@ def test_choose_takes_the_highest_auc_off_the_reported_states_a_tie_going_to_the
         choose_option(sweep(tmp_path / "part", {0.1: 8, 1: None}, held_out), "policy", near=1)
     printed = cli("sweep", "choose", str(tie), "--option", "policy", "--near", "1")
     assert printed.returncode == 0, printed.stderr
-    assert "chosen: policy=1 " in printed.stdout.replace("\n", " ") and "episode interval" in printed.stdout
+    said = " ".join(printed.stdout.split())
+    assert "chosen: policy=1 " in said and "episode interval" in said
+    assert "m2distill's is 0.1): run it with --algo-option policy=1" in said  # not the default: set it
+    said = " ".join(cli("sweep", "choose", str(tmp_path / "clear"), "--option", "policy").stdout.split())
+    assert "chosen: policy=0.1 " in said and "it is the default already: `--algos m2distill` runs it" in said

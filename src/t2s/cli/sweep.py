@@ -133,8 +133,19 @@ def choose(
                       f"[{100 * low:.1f}, {100 * high:.1f}]", "chosen" if value == choice.chosen else "")
     print_table(table)
     console.print(f"chosen: {option}={choice.chosen} (the reported runs roll out init states "
-                  f"{choice.reported.start}–{choice.reported.stop - 1}, which this sweep did not); run it with "
-                  f"--algo-option {option}={choice.chosen}, or in a sweep --grid {option}={choice.chosen}")
+                  f"{choice.reported.start}–{choice.reported.stop - 1}, which this sweep did not); "
+                  + _how_to_run(choice))
+
+
+def _how_to_run(choice) -> str:
+    """What to run with the chosen value: the algorithm as it is where that is its default,
+    else with the option set, which labels the run's row with it (and keeps it out of the
+    report's checks against the paper's ordering, made on rows without options)."""
+    if all(default == choice.chosen for default in choice.defaults.values()):
+        return f"it is the default already: `--algos {','.join(choice.defaults)}` runs it"
+    defaults = ", ".join(f"{algo}'s is {default}" for algo, default in choice.defaults.items())
+    return (f"the default differs ({defaults}): run it with --algo-option {choice.option}={choice.chosen}, or in a "
+            f"sweep --grid {choice.option}={choice.chosen} (a row run with an option is labelled with it)")
 
 
 def print_status(statuses) -> None:
@@ -158,9 +169,9 @@ def print_status(statuses) -> None:
     unfinished_left = [h for s, h in zip(statuses, left) if s.unfinished]
     costed = [h for h in unfinished_left if h is not None]
     if costed:
-        console.print(f"about {sum(costed):.1f} cell-hours left for the {len(costed)} unfinished cells costed (each as "
-                      "its suite and algorithm's finished cells here, their median, else as its own stored costs "
-                      "project it; less what it has stored)"
+        console.print(f"about {sum(costed):.1f} cell-hours left for the {len(costed)} unfinished cell(s) costed "
+                      "(each as its suite and algorithm's finished cells here, their median, else as its own "
+                      "stored costs project it; less what it has stored)"
                       + (f"; {len(unfinished_left) - len(costed)} more with nothing to go by"
                          if len(costed) < len(unfinished_left) else ""))
     elif unfinished_left:

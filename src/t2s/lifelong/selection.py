@@ -37,6 +37,7 @@ class Choice:
     states: range  # the init states the sweep's cells rolled out
     reported: range  # the init states the reported runs roll out, which the sweep's did not
     intervals: dict[Any, tuple[float, float]]  # each value -> its mean AUC's 95 % episode-noise interval
+    defaults: dict[str, Any]  # each algorithm of the sweep -> the option's default in it (None: it has none)
 
     def mean(self, value: Any) -> float:
         return statistics.fmean(self.values[value])
@@ -75,7 +76,8 @@ def choose_option(sweep: Path, option: str, near: float | None = None) -> Choice
                        "by a rule fixed beforehand (--near V: the numeric value nearest V)")
     chosen = min(tied, key=lambda v: (abs(v - near), v)) if len(tied) > 1 else tied[0]
     intervals = {value: _auc_interval(of_value) for value, of_value in runs.items()}
-    return Choice(option, values, chosen, rolled, reported, intervals)
+    defaults = {algo: algorithm_class(algo).option_defaults.get(option) for algo in spec.algos}
+    return Choice(option, values, chosen, rolled, reported, intervals, defaults)
 
 
 def _auc_interval(runs: list[RunResults]) -> tuple[float, float]:

@@ -259,37 +259,53 @@ def projected_hours(results: RunResults, saved: tuple[int, TrainProgress] | None
     """The whole run's hours (training and rolled-out evaluation) as its own stored costs
     project them, for a cell with no finished kin to go by.
 
-    Every task trains as long as the trained ones did on average (its saved epochs' median ×
-    the epochs while none has: a PackNet task's retraining shows only once one is trained),
-    and evaluates as the protocol says: the task itself as often as each finished task was,
-    and every earlier task once after it; each evaluation costs what one of its kind (the
-    task itself, or an earlier task) has cost so far on average, a copy counting as nothing.
-    Until an earlier task has been evaluated, those are costed as rolled out: an upper bound
-    for methods that copy them (T2S, PackNet). A method that forgets fails ever more episodes
-    at the step cap, so its later evaluations cost more than its early ones: a lower bound
-    then. None for runs with stages of several tasks (Multitask, LOTUS's protocol) or nothing
-    evaluated yet.
+    Each stage trains as long as the trained stages of its size did on average; with none of
+    its size trained, as the stage in training if it has its size (its saved epochs' median ×
+    the epochs), else as the trained stages' average per task × its tasks (a PackNet task's
+    retraining shows only once one is trained). Each stage evaluates as the protocol says: its
+    own tasks as often as those of the finished stages of its size were (else once per
+    evaluated epoch and once after a one-task stage, once after a stage of several), and every
+    earlier task once after it. Each evaluation costs what one of its kind (a task of its own
+    stage, of a stage of that size where there is one, or an earlier task) has cost so far on
+    average, a copy counting as nothing; until an earlier task has been evaluated, those are
+    costed as rolled out: an upper bound for methods that copy them (T2S, PackNet). A method
+    that forgets fails ever more episodes at the step cap, so its later evaluations cost more
+    than its early ones: a lower bound then. None while nothing is evaluated or nothing says
+    how long a stage trains.
     """
-    m, done, config = len(results.task_ids), results.evaluations, RunConfig.from_dict(results.config)
-    own = [e for e in done if e.task == e.after_task]  # the task just trained: during and after
-    earlier = [e for e in done if e.task < e.after_task]
-    if any(len(g) > 1 for g in results.stage_groups()) or not own:
+    groups, config = results.stage_groups(), RunConfig.from_dict(results.config)
+    stage = {t: i for i, group in enumerate(groups) for t in group}
+    own = [e for e in results.evaluations if stage[e.task] == stage[e.after_task]]
+    earlier = [e for e in results.evaluations if stage[e.task] < stage[e.after_task]]
+    trained = [sum(epoch["seconds"] for epoch in s) for s in results.train]
+    finished = [g for g in groups if max(g) < results.finished_tasks]
+    training = [_stage_training(len(g), groups, trained, saved, config) for g in groups[len(trained):]]
+    if not own or None in training:
         return None
-    trained = [sum(epoch["seconds"] for epoch in task) for task in results.train]
-    if trained:
-        training_s = statistics.mean(trained)
-    elif saved is not None:
-        training_s = statistics.median(e.seconds for e in saved[1].epochs) * config.train.epochs
-    else:
-        return None
-    finished = results.finished_tasks
-    own_per_task = (sum(e.after_task < finished for e in own) / finished if finished
-                    else len(eval_epochs(config)) + 1)
     # a copy's source is an earlier evaluation of the same task, so the first of `own` is rolled out
     earlier_s = statistics.mean(e.seconds for e in earlier or [e for e in own if e.reused_from is None])
-    total_s = (m * training_s + m * own_per_task * statistics.mean(e.seconds for e in own)
-               + m * (m - 1) / 2 * earlier_s)
+    total_s = sum(trained) + sum(t for t in training if t is not None)
+    for i, group in enumerate(groups):
+        size = len(group)
+        own_kin = [e for e in own if len(groups[stage[e.task]]) == size] or own
+        done_kin = [g for g in finished if len(g) == size]
+        done_own = sum(stage[e.task] < len(finished) and len(groups[stage[e.task]]) == size for e in own)
+        per_task = done_own / (len(done_kin) * size) if done_kin else len(eval_epochs(config)) + 1 if size == 1 else 1
+        total_s += size * per_task * statistics.mean(e.seconds for e in own_kin) + sum(map(len, groups[:i])) * earlier_s
     return total_s / 3600
+
+
+def _stage_training(size: int, groups: list[list[int]], trained: list[float],
+                    saved: tuple[int, TrainProgress] | None, config: RunConfig) -> float | None:
+    """Seconds an untrained stage of ``size`` tasks is projected to train (``projected_hours``)."""
+    kin = [s for s, group in zip(trained, groups) if len(group) == size]
+    if kin:
+        return statistics.mean(kin)
+    if saved is not None and len(groups[len(trained)]) == size:
+        return statistics.median(e.seconds for e in saved[1].epochs) * config.train.epochs
+    if trained:
+        return sum(trained) / sum(map(len, groups[:len(trained)])) * size
+    return None
 
 
 def hours_left(statuses: list[CellStatus]) -> list[float | None]:
