@@ -229,6 +229,7 @@ def test_status_names_a_stage_of_several_tasks_by_all_of_them():
     assert unfinished_task(run, None) == "tasks 1–6/8: trained, 0/6 of its row evaluated"
     run.trained_tasks = run.finished_tasks = 6
     assert unfinished_task(run, (6, progress)) == f"task 7/8: epoch 1/{epochs} saved"
+    assert unfinished_task(run, None) == "task 7/8: no epoch saved yet"  # its training has just begun
 
 
 def test_settings_of_a_head_the_policy_does_not_have_make_no_other_run():

@@ -344,7 +344,7 @@ def unfinished_task(results: RunResults, saved: tuple[int, TrainProgress] | None
         evaluated = {e.task for e in results.evaluations if e.epoch is None and e.after_task == k - 1}
         return f"{tasks(k - 1)}: trained, {len(evaluated)}/{k} of its row evaluated"
     if saved is None:
-        return ""
+        return f"{tasks(k)}: no epoch saved yet"
     epochs = RunConfig.from_dict(results.config).train.epochs
     return f"{tasks(saved[0])}: epoch {saved[1].last_epoch}/{epochs} saved"
 
