@@ -50,10 +50,10 @@ KIN = {"ewc": ("sequential",), "m2distill": ("er", "sequential"), "lotus": ("er"
 def cell_cost(run: RunResults) -> dict[str, float]:
     """Hours of one finished run: training, evaluation, and their sum; plus the unit costs."""
     ledger = run.time_ledger()
-    epoch_s = [epoch["seconds"] for task in run.train for epoch in task]
-    # The median epoch: an epoch during which the run was paused or shared the cores is an outlier, not a cost.
-    s_per_epoch = statistics.median(epoch_s) if epoch_s else 0.0
-    train_s = s_per_epoch * len(epoch_s)
+    # Each stage's median epoch × its epochs: an epoch during which the run was paused or shared the
+    # cores is an outlier, not a cost, while stages differ for real (longer demos, LOTUS's skills).
+    train_s = sum(statistics.median(e["seconds"] for e in stage) * len(stage) for stage in run.train if stage)
+    s_per_epoch = train_s / max(sum(map(len, run.train)), 1)
     rolled = [e for e in run.evaluations if e.reused_from is None]
     episodes = sum(e.episodes for e in rolled)
     return {"train_h": train_s / 3600, "eval_h": ledger["evaluation_s"] / 3600,
@@ -121,10 +121,10 @@ def main() -> None:
         f"Machine of the measured runs: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
         "(a cell uses both: 2 env workers and the policy). Command: `.venv/bin/python benchmarks/capacity_plan.py "
         + " ".join(str(d) for d in args.runs) + f" --nodes {args.nodes}`.", "",
-        "One cell = one lifelong run of one suite (10 tasks), laptop profile. Training: the run's median epoch × "
-        "its epochs, so epochs during which it was paused or shared the cores do not count. Evaluation: the "
-        "seconds the run stored, an upper bound where it shared the machine with other jobs (every run below "
-        "did at times, and was paused for benchmarks):", "",
+        "One cell = one lifelong run of one suite (10 tasks), laptop profile. Training: each task's median epoch × "
+        "its epochs (s / epoch: their mean), so epochs during which it was paused or shared the cores do not "
+        "count. Evaluation: the seconds the run stored, an upper bound where it shared the machine with other "
+        "jobs (every run below did at times, and was paused for benchmarks):", "",
         "| method | s / epoch | s / episode | evaluations rolled out | copied | training h | evaluation h | "
         "cell h | source |", "|---|---|---|---|---|---|---|---|---|", *rows, "",
         f"The grid: {SUITES} suites × {len(METHODS)} methods × {SEEDS} seeds = {SUITES * len(METHODS) * SEEDS} "
