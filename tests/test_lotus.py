@@ -175,3 +175,6 @@ def test_lotus_own_protocol_trains_the_base_tasks_together_and_measures_by_stage
     with pytest.raises(T2SError, match="several tasks together"):
         results.metrics("epoch1")
     assert set(results.extra["lotus_discovery"]["tasks"]) == {"0", "1", "2"}
+    report = write_report([tmp_path / "run"], tmp_path / "report").read_text()
+    assert "lotus (base_tasks=2, protocol=lotus)" in report and "| 1–2 |" in report  # the base stage is one row
+    assert "They are over stages: tasks 1–2 count as one, the mean of its tasks." in report

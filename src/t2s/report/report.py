@@ -19,7 +19,7 @@ from t2s.lifelong.algorithms import algorithm_class
 from t2s.lifelong.bootstrap import DRAWS, resample
 from t2s.lifelong.config import RunConfig
 from t2s.lifelong.metrics import DIAGS
-from t2s.lifelong.results import RESULTS_FILE, RunResults, eval_states, results_file
+from t2s.lifelong.results import RESULTS_FILE, RunResults, eval_states, results_file, stage_label
 from t2s.report import plots
 from t2s.report.ablations import ablations_md
 from t2s.report.paper import NOTE as PAPER_NOTE
@@ -67,7 +67,9 @@ def _noise_md(run: RunResults, intervals: dict[str, list[tuple[float, float] | N
             continue
         cells = ["–" if v is None or b is None else f"{100 * v:.1f} {_bracket(b)}" for v, b in zip(values, bounds)]
         readings.append(f"{diag} {' / '.join(cells)}")
-    return [f"FWT / NBT / AUC, each with its 95 % episode-noise interval: {'; '.join(readings)}.", ""]
+    staged = [stage_label(g) for g in run.stage_groups() if len(g) > 1]
+    over = f" They are over stages: tasks {', '.join(staged)} count as one, the mean of its tasks." if staged else ""
+    return [f"FWT / NBT / AUC, each with its 95 % episode-noise interval: {'; '.join(readings)}.{over}", ""]
 
 
 def table_one(runs: list[RunResults], diag: str,
