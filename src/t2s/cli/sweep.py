@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.table import Table
 
 from t2s import T2SError
 from t2s.cli.console import console, print_table
+
+if TYPE_CHECKING:
+    from t2s.lifelong.selection import Choice
 
 app = typer.Typer(help="A grid of lifelong runs (suites × algorithms × seeds × options), resumable.")
 
@@ -137,7 +141,7 @@ def choose(
                   + _how_to_run(choice))
 
 
-def _how_to_run(choice) -> str:
+def _how_to_run(choice: Choice) -> str:
     """What to run with the chosen value: the algorithm as it is where that is its default,
     else with the option set, which labels the run's row with it (and keeps it out of the
     report's checks against the paper's ordering, made on rows without options)."""

@@ -284,15 +284,18 @@ def projected_hours(results: RunResults, saved: tuple[int, TrainProgress] | None
         return None
     # a copy's source is an earlier evaluation of the same task, so the first of `own` is rolled out
     earlier_s = statistics.mean(e.seconds for e in earlier or [e for e in own if e.reused_from is None])
-    total_s = sum(trained) + sum(t for t in training if t is not None)
-    for i, group in enumerate(groups):
-        size = len(group)
+
+    def own_s(size: int) -> float:
+        """Seconds a stage of ``size`` tasks spends evaluating its own tasks."""
         own_kin = [e for e in own if len(groups[stage[e.task]]) == size] or own
         done_kin = [g for g in finished if len(g) == size]
         done_own = sum(stage[e.task] < len(finished) and len(groups[stage[e.task]]) == size for e in own)
         per_task = done_own / (len(done_kin) * size) if done_kin else len(eval_epochs(config)) + 1 if size == 1 else 1
-        total_s += size * per_task * statistics.mean(e.seconds for e in own_kin) + sum(map(len, groups[:i])) * earlier_s
-    return total_s / 3600
+        return size * per_task * statistics.mean(e.seconds for e in own_kin)
+
+    own_by_size = {size: own_s(size) for size in {len(g) for g in groups}}
+    evaluation_s = sum(own_by_size[len(g)] + sum(map(len, groups[:i])) * earlier_s for i, g in enumerate(groups))
+    return (sum(trained) + sum(t for t in training if t is not None) + evaluation_s) / 3600
 
 
 def _stage_training(size: int, groups: list[list[int]], trained: list[float],
